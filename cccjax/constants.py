@@ -1,0 +1,34 @@
+"""Named constants shared by the data layer, the simulator and the agents.
+
+Matterport3D conventions (heading clockwise from +y, z up) and R2R protocol values live here so
+that no module carries a bare magic number.
+"""
+
+import math
+
+# Panorama discretisation: 12 headings x 3 elevations. View ix looks at heading (ix % 12) * 30 deg,
+# elevation (ix // 12 - 1) * 30 deg: row 0 looks down, row 1 level, row 2 up.
+NUM_VIEWS = 36
+NUM_HEADINGS = 12
+NUM_ELEVATIONS = 3
+VIEW_STEP = math.radians(30.0)
+LEVEL_ROW = 1
+# Horizontal half field of view of a view (vfov 60, 640x480): neighbours within it are navigable.
+HALF_HFOV = math.radians(40.0)
+
+ANGLE_FEAT_DIM = 128  # [sin h, cos h, sin e, cos e] interleaved, repeated 32 times.
+
+# Vocabulary specials: PAD/UNK/EOS are the first lines of the R2R vocab files; BOS is appended.
+PAD = 0
+UNK = 1
+EOS = 2
+MAX_INSTR_LEN = 80
+
+# R2R protocol.
+SUCCESS_RADIUS = 3.0  # metres; success is NE < SUCCESS_RADIUS (strict).
+MAX_ACTION_STEPS = 35  # follower step limit (EnvDrop maxAction).
+
+# Low-level (visuomotor) action space of the Seq2Seq baseline.
+LOW_LEFT, LOW_RIGHT, LOW_UP, LOW_DOWN, LOW_FORWARD, LOW_STOP = range(6)
+NUM_LOW_ACTIONS = 6
+LOW_ACTION_NAMES = ("left", "right", "up", "down", "forward", "stop")
