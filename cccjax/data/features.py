@@ -13,6 +13,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import secrets
+import shutil
 from typing import Iterable, Mapping, Sequence
 
 import numpy as np
@@ -23,6 +25,8 @@ FORMAT = "cccjax-features"
 VERSION = 1
 ARRAY_FILE = "features.npy"
 INDEX_FILE = "index.json"
+STORE_FILES = frozenset({ARRAY_FILE, INDEX_FILE})
+STORE_DTYPES = ("float16", "float32")
 
 
 class FeatureStoreError(ValueError):
@@ -96,3 +100,135 @@ def write_index(path: str, keys: Iterable[str], dim: int, dtype: str, source: st
                keys=list(keys), source=source)
   with open(os.path.join(path, INDEX_FILE), "w") as f:
     json.dump(index, f)
+
+
+def check_store_target(path: str, overwrite: bool) -> None:
+  """Raises unless a new store may be put at `path`.
+
+  Allowed: nothing there, an empty directory, or (only with `overwrite`) an existing store. A
+  directory holding anything else is never replaced, so a mistyped path cannot delete user data.
+  """
+  if not os.path.lexists(path):
+    return
+  if os.path.islink(path) or not os.path.isdir(path):
+    raise FeatureStoreError(f"{path}: exists and is not a directory; refusing to replace it")
+  entries = set(os.listdir(path))
+  if not entries:
+    return
+  if not entries <= STORE_FILES:
+    raise FeatureStoreError(
+        f"{path}: exists and is not a feature store (holds {sorted(entries - STORE_FILES)[:3]});"
+        " refusing to replace it")
+  if not overwrite:
+    raise FeatureStoreError(f"{path}: a feature store already exists there; refusing to overwrite it")
+
+
+def _fresh_dir(parent: str, prefix: str) -> str:
+  """Creates a new uniquely named directory (mkdir honours the umask, unlike mkdtemp's 0700)."""
+  while True:
+    path = os.path.join(parent, f"{prefix}{secrets.token_hex(4)}")
+    try:
+      os.mkdir(path)
+      return path
+    except FileExistsError:
+      continue
+
+
+def _fsync(path: str) -> None:
+  fd = os.open(path, os.O_RDONLY)
+  try:
+    os.fsync(fd)
+  finally:
+    os.close(fd)
+
+
+class StoreWriter:
+  """Streams rows into a new store; nothing at `path` changes until `commit`.
+
+  Rows go into a preallocated memory-mapped features.npy inside a hidden directory next to
+  `path` (same file system, so the final rename is atomic). index.json is written last, so a
+  killed writer leaves only that hidden directory, which never opens as a store. Use as a
+  context manager: leaving the block without `commit` (an error, Ctrl-C) removes it.
+  """
+
+  def __init__(self, path: str, keys: Sequence[str], dim: int, dtype: str = "float16",
+               source: str = "", overwrite: bool = False):
+    self.path = os.path.abspath(path)
+    self.keys = list(keys)
+    self.dim = int(dim)
+    self.dtype = np.dtype(dtype)
+    self.source = source
+    self.overwrite = overwrite
+    if self.dtype.name not in STORE_DTYPES:
+      raise FeatureStoreError(f"{path}: dtype {self.dtype.name!r} not one of {STORE_DTYPES}")
+    if self.dim <= 0:
+      raise FeatureStoreError(f"{path}: feature dim must be positive, got {self.dim}")
+    if len(set(self.keys)) != len(self.keys):
+      raise FeatureStoreError(f"{path}: duplicate keys")
+    check_store_target(self.path, overwrite)
+    parent = os.path.dirname(self.path)
+    os.makedirs(parent, exist_ok=True)
+    self.tmp_path = _fresh_dir(parent, f".{os.path.basename(self.path)}.tmp-")
+    self._written = 0
+    try:
+      self._array = np.lib.format.open_memmap(
+          os.path.join(self.tmp_path, ARRAY_FILE), mode="w+", dtype=self.dtype,
+          shape=(len(self.keys), NUM_VIEWS, self.dim))
+    except BaseException:
+      shutil.rmtree(self.tmp_path, ignore_errors=True)
+      raise
+
+  @property
+  def rows_written(self) -> int:
+    return self._written
+
+  @property
+  def nbytes(self) -> int:
+    return len(self.keys) * NUM_VIEWS * self.dim * self.dtype.itemsize
+
+  def append(self, values: np.ndarray) -> None:
+    """Writes the next row (36, dim), cast to the store dtype; rows follow `keys` order."""
+    if self._array is None:
+      raise FeatureStoreError(f"{self.path}: writer already closed")
+    if self._written >= len(self.keys):
+      raise FeatureStoreError(f"{self.path}: more rows than the {len(self.keys)} keys")
+    values = np.asarray(values)
+    if values.shape != (NUM_VIEWS, self.dim):
+      raise FeatureStoreError(
+          f"{self.path}: row {self._written} ({self.keys[self._written]}) has shape {values.shape},"
+          f" expected {(NUM_VIEWS, self.dim)}")
+    self._array[self._written] = values
+    self._written += 1
+
+  def commit(self) -> None:
+    """Flushes the array, writes index.json and moves the store into place."""
+    if self._array is None:
+      raise FeatureStoreError(f"{self.path}: writer already closed")
+    if self._written != len(self.keys):
+      raise FeatureStoreError(
+          f"{self.path}: only {self._written} of {len(self.keys)} rows were written")
+    self._array.flush()
+    self._array = None  # drops the mapping before the file is renamed
+    _fsync(os.path.join(self.tmp_path, ARRAY_FILE))
+    write_index(self.tmp_path, self.keys, dim=self.dim, dtype=self.dtype.name, source=self.source)
+    _fsync(os.path.join(self.tmp_path, INDEX_FILE))
+    check_store_target(self.path, self.overwrite)  # again: something may have appeared meanwhile
+    old = None
+    if os.path.isdir(self.path) and os.listdir(self.path):
+      old = _fresh_dir(os.path.dirname(self.path), f".{os.path.basename(self.path)}.old-")
+      os.rename(self.path, old)  # onto the empty placeholder, so the name stays reserved
+    os.rename(self.tmp_path, self.path)  # POSIX rename replaces an empty directory
+    if old is not None:
+      shutil.rmtree(old, ignore_errors=True)
+
+  def abort(self) -> None:
+    """Discards everything written; `path` is left as it was."""
+    self._array = None
+    shutil.rmtree(self.tmp_path, ignore_errors=True)
+
+  def __enter__(self) -> "StoreWriter":
+    return self
+
+  def __exit__(self, *exc) -> None:
+    if os.path.isdir(self.tmp_path):  # not committed (an error, or no commit call)
+      self.abort()

@@ -1,0 +1,185 @@
+"""R2R split files -> episodes as arrays; the sampler of unlabeled paths.
+
+An episode is one (path, instruction) pair: instr_id "<path_id>_<k>". Goals, teacher actions and
+SPL always use graph distances, never the JSON's `distance` field (8 val_unseen paths are not
+shortest paths in the current graphs).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import warnings
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from cccjax.constants import MAX_INSTR_LEN, PAD
+from cccjax.data.graphs import GraphError, GraphIndex
+from cccjax.data.vocab import Vocab, split_sentence
+
+SPLITS = ("train", "val_seen", "val_unseen", "test")
+
+
+class EpisodeError(ValueError):
+  """A split file that is missing or malformed, or names something the graphs do not have."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Episodes:
+  """Host-side episodes of one split (numpy; batches go to device through `take`)."""
+  instr_ids: tuple[str, ...]  # "<path_id>_<k>"
+  scan: np.ndarray  # (E,) int32 scan index in the GraphIndex
+  start: np.ndarray  # (E,) int32
+  heading: np.ndarray  # (E,) float32 start heading, radians
+  goal: np.ndarray  # (E,) int32 (== start where the split has no goals)
+  path: np.ndarray  # (E, P) int32 ground-truth path, padded with its last node
+  path_len: np.ndarray  # (E,) int32 viewpoints on the path
+  tokens: np.ndarray  # (E, L) int32 [BOS] words [EOS] PAD...
+  has_goal: bool = True
+  num_truncated: int = 0  # instructions cut to the token limit
+
+  def __len__(self) -> int:
+    return len(self.instr_ids)
+
+  def take(self, idx) -> dict[str, np.ndarray]:
+    """A batch as a dict of arrays (what the simulator and agents take)."""
+    idx = np.asarray(idx)
+    return dict(scan=self.scan[idx], start=self.start[idx], heading=self.heading[idx],
+                goal=self.goal[idx], path=self.path[idx], path_len=self.path_len[idx],
+                tokens=self.tokens[idx])
+
+
+def _fail(path, record, field, why):
+  raise EpisodeError(f"{path}: record {record}, field {field!r}: {why}")
+
+
+def read_split(path: str) -> list[dict]:
+  if not os.path.exists(path):
+    raise EpisodeError(f"{path}: split file missing")
+  try:
+    with open(path) as f:
+      items = json.load(f)
+  except json.JSONDecodeError as e:
+    raise EpisodeError(f"{path}: malformed or truncated JSON ({e})") from None
+  if not isinstance(items, list):
+    raise EpisodeError(f"{path}: expected a JSON list of path records")
+  return items
+
+
+def load_episodes(path: str, index: GraphIndex, vocab: Vocab, max_len: int = MAX_INSTR_LEN,
+                  max_path: int = 7) -> Episodes:
+  """Reads `R2R_<split>.json`; every viewpoint must be an included viewpoint of its scan."""
+  items = read_split(path)
+  rows = []
+  num_truncated = 0
+  has_goal = None
+  for i, item in enumerate(items):
+    rec = f"{i} (path_id {item.get('path_id', '?')})" if isinstance(item, dict) else str(i)
+    if not isinstance(item, dict):
+      _fail(path, rec, "<record>", "not an object")
+    for field in ("scan", "path", "path_id", "heading", "instructions"):
+      if field not in item:
+        _fail(path, rec, field, "missing")
+    where = f"{path}: record {rec}: "
+    try:
+      s = index.scan_id(item["scan"], where)
+      nodes = [index.node_id(item["scan"], v, where) for v in item["path"]]
+    except GraphError as e:
+      raise EpisodeError(str(e)) from None
+    if not nodes:
+      _fail(path, rec, "path", "empty")
+    if len(nodes) > max_path:
+      _fail(path, rec, "path", f"{len(nodes)} viewpoints, more than max_path={max_path}")
+    if has_goal is None:
+      has_goal = len(nodes) > 1
+    heading = item["heading"]
+    if not isinstance(heading, (int, float)) or not math.isfinite(heading):
+      _fail(path, rec, "heading", f"not a finite number: {heading!r}")
+    instrs = item["instructions"]
+    if not isinstance(instrs, list) or not instrs:
+      _fail(path, rec, "instructions", "expected a non-empty list of strings")
+    for k, text in enumerate(instrs):
+      if not isinstance(text, str) or not split_sentence(text):
+        _fail(path, rec, f"instructions[{k}]", "empty instruction")
+      tokens, cut = vocab.encode(text, max_len)
+      num_truncated += cut
+      rows.append((f"{item['path_id']}_{k}", s, nodes, float(heading), tokens))
+  if not rows:
+    raise EpisodeError(f"{path}: no episodes")
+  if num_truncated:
+    warnings.warn(f"{path}: {num_truncated} instruction(s) longer than {max_len} tokens were cut")
+  P = max_path  # fixed, so every split batches to the same shapes
+  padded = np.array([r[2] + [r[2][-1]] * (P - len(r[2])) for r in rows], np.int32)
+  return Episodes(
+      instr_ids=tuple(r[0] for r in rows), scan=np.array([r[1] for r in rows], np.int32),
+      start=padded[:, 0].copy(), heading=np.array([r[3] for r in rows], np.float32),
+      goal=np.array([r[2][-1] for r in rows], np.int32), path=padded,
+      path_len=np.array([len(r[2]) for r in rows], np.int32),
+      tokens=np.stack([r[4] for r in rows]), has_goal=bool(has_goal),
+      num_truncated=num_truncated)
+
+
+def shortest_path(arrays: Mapping[str, np.ndarray], s: int, i: int, j: int) -> list[int]:
+  """Node sequence i -> j following the teacher's next hops."""
+  K = arrays["nbr"].shape[-1]
+  out = [i]
+  while out[-1] != j:
+    hop = arrays["next_hop"][s, out[-1], j]
+    if hop == K:
+      raise GraphError(f"no path from node {i} to node {j} in scan index {s}")
+    out.append(int(arrays["nbr"][s, out[-1], hop]))
+  return out
+
+
+def hop_counts(arrays: Mapping[str, np.ndarray], s: int) -> np.ndarray:
+  """(N, N) number of edges on the teacher's shortest path; -1 where unreachable or padding."""
+  nbr, nh = arrays["nbr"][s], arrays["next_hop"][s]
+  N, K = nbr.shape
+  goal = np.broadcast_to(np.arange(N)[None, :], (N, N))
+  cur = np.broadcast_to(np.arange(N)[:, None], (N, N)).copy()
+  hops = np.zeros((N, N), np.int32)
+  alive = np.isfinite(arrays["dist"][s]) & (cur != goal)
+  for _ in range(N):
+    if not alive.any():
+      break
+    slot = nh[cur, goal]
+    nxt = nbr[cur, np.minimum(slot, K - 1)]
+    cur = np.where(alive, nxt, cur)
+    hops += alive
+    alive &= cur != goal
+  hops[~np.isfinite(arrays["dist"][s])] = -1
+  return hops
+
+
+def sample_paths(arrays: Mapping[str, np.ndarray], index: GraphIndex, scans: Sequence[str],
+                 num: int, seed: int, min_edges: int = 4, max_edges: int = 6,
+                 min_dist: float = 5.0, max_len: int = MAX_INSTR_LEN) -> Episodes:
+  """Unlabeled paths for the cycle loss (R2R protocol): shortest paths of `min_edges`-`max_edges`
+  edges and at least `min_dist` metres between viewpoints of the given scans, drawn uniformly
+  over all such pairs without replacement (with replacement only if `num` exceeds them)."""
+  pairs = []
+  for scan in sorted(set(scans)):
+    s = index.scan_id(scan)
+    h = hop_counts(arrays, s)
+    ok = (h >= min_edges) & (h <= max_edges) & (arrays["dist"][s] >= min_dist)
+    i, j = np.nonzero(ok)
+    pairs.append(np.stack([np.full_like(i, s), i, j], -1))
+  pairs = np.concatenate(pairs)
+  if len(pairs) == 0:
+    raise EpisodeError(f"no viewpoint pairs with {min_edges}-{max_edges} edges and >= {min_dist} m"
+                       f" in scans {sorted(set(scans))}")
+  rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5A3F]))
+  pick = rng.choice(len(pairs), size=num, replace=num > len(pairs))
+  chosen = pairs[pick]
+  paths = [shortest_path(arrays, int(s), int(i), int(j)) for s, i, j in chosen]
+  P = max_edges + 1
+  padded = np.array([p + [p[-1]] * (P - len(p)) for p in paths], np.int32)
+  heading = rng.uniform(0.0, 2 * math.pi, size=num).astype(np.float32)
+  return Episodes(
+      instr_ids=tuple(f"aug{k}_0" for k in range(num)), scan=chosen[:, 0].astype(np.int32),
+      start=padded[:, 0].copy(), heading=heading, goal=padded[:, -1].copy(), path=padded,
+      path_len=np.array([len(p) for p in paths], np.int32),
+      tokens=np.full((num, max_len), PAD, np.int32))

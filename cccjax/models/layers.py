@@ -1,0 +1,264 @@
+"""Building blocks shared by every agent: sizes, one LSTM, one soft-dot attention, a sequence encoder.
+
+All modules are Flax Linen modules used as pure functions (`module.init` / `module.apply`). Arrays
+are batch-major; recurrences run with `nn.scan` (lifted `lax.scan`) so parameters are shared over
+time and one compile serves every sequence length.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable, NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from cccjax.constants import ANGLE_FEAT_DIM
+
+# --------------------------------------------------------------------------------------------------
+# Sizes
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+  """Sizes and dropout rates of all agents (REFERENCE A2-A5, B4)."""
+  vocab_size: int  # including the appended BOS (R2R: 991 + 1)
+  wemb: int = 256  # word embedding
+  hidden: int = 512  # LSTM hidden (bi-LSTMs use hidden // 2 per direction)
+  aemb: int = 64  # EnvDrop action (heading) embedding
+  low_aemb: int = 32  # Seq2Seq low-level action embedding (A5)
+  dot_dim: int = 256  # Speaker-Follower visual attention and eltwise scoring (A4)
+  dropout: float = 0.5  # follower / creator / discriminator
+  feat_dropout: float = 0.3  # on the visual dims of view features
+  speaker_dropout: float = 0.6  # EnvDrop speaker (B2)
+
+  @property
+  def bos(self) -> int:
+    return self.vocab_size - 1
+
+
+_SCALES = {
+    "paper": dict(wemb=256, hidden=512, aemb=64, low_aemb=32, dot_dim=256),
+    "cpu": dict(wemb=64, hidden=128, aemb=32, low_aemb=16, dot_dim=64),
+    "smoke": dict(wemb=16, hidden=32, aemb=8, low_aemb=8, dot_dim=16),
+}
+
+
+def model_config(scale: str, vocab_size: int, **overrides) -> ModelConfig:
+  """The sizes of one named scale ('smoke', 'cpu', 'paper'), with optional overrides."""
+  if scale not in _SCALES:
+    raise ValueError(f"unknown model scale {scale!r}; expected one of {sorted(_SCALES)}")
+  return ModelConfig(vocab_size=vocab_size, **{**_SCALES[scale], **overrides})
+
+
+def rngs_for(rng: jax.Array | None, train: bool) -> dict[str, jax.Array]:
+  """The `rngs` argument of `apply`: dropout only draws in training."""
+  if not train:
+    return {}
+  if rng is None:
+    raise ValueError("train=True needs an rng for dropout")
+  return {"dropout": rng}
+
+
+def param_count(params) -> int:
+  return int(sum(x.size for x in jax.tree.leaves(params)))
+
+
+# --------------------------------------------------------------------------------------------------
+# View features: concat(visual F dims, 128 angle dims)
+
+
+def check_view_dim(x: jax.Array, feat_dim: int, what: str) -> None:
+  if x.shape[-1] != feat_dim + ANGLE_FEAT_DIM:
+    raise ValueError(f"{what}: last dim {x.shape[-1]}, expected feat_dim + {ANGLE_FEAT_DIM} ="
+                     f" {feat_dim + ANGLE_FEAT_DIM}")
+
+
+def map_visual(x: jax.Array, feat_dim: int, fn: Callable[[jax.Array], jax.Array]) -> jax.Array:
+  """Applies fn to the visual dims x[..., :feat_dim] only; angle dims pass through."""
+  if feat_dim == 0:
+    return x
+  return jnp.concatenate([fn(x[..., :feat_dim]), x[..., feat_dim:]], axis=-1)
+
+
+def env_drop(x: jax.Array, feat_dim: int, env_mask: jax.Array) -> jax.Array:
+  """Multiplies the visual dims of x (B, ..., F+128) by a per-sample mask env_mask (B, F)."""
+  shape = (env_mask.shape[0],) + (1,) * (x.ndim - 2) + (feat_dim,)
+  return map_visual(x, feat_dim, lambda v: v * env_mask.reshape(shape))
+
+
+class FeatureDropout(nn.Module):
+  """Dropout on the visual dims only (REFERENCE A2 step 2); an env-drop mask replaces it."""
+  feat_dim: int
+  rate: float
+
+  @nn.compact
+  def __call__(self, x: jax.Array, deterministic: bool,
+               env_mask: jax.Array | None = None) -> jax.Array:
+    # x: (B, ..., F+128) float32; env_mask: (B, F) float32 or None
+    if env_mask is not None:
+      return env_drop(x, self.feat_dim, env_mask)
+    drop = nn.Dropout(self.rate)
+    return map_visual(x, self.feat_dim, lambda v: drop(v, deterministic=deterministic))
+
+
+# --------------------------------------------------------------------------------------------------
+# LSTM with an explicit carry
+
+
+class LSTMState(NamedTuple):
+  c: jax.Array  # (B, H) float32 cell
+  h: jax.Array  # (B, H) float32 hidden
+
+
+def zero_state(batch: int, features: int) -> LSTMState:
+  z = jnp.zeros((batch, features), jnp.float32)
+  return LSTMState(z, z)
+
+
+def _masked_step(cell: nn.Module, state: LSTMState, x: jax.Array,
+                 mask: jax.Array | None) -> tuple[LSTMState, jax.Array]:
+  (c, h), out = cell(tuple(state), x)
+  new = LSTMState(c, h)
+  if mask is None:
+    return new, out
+  # Masked positions keep the old carry and emit zeros, so padding never leaks into valid outputs.
+  m = mask[:, None]
+  new = LSTMState(jnp.where(m, new.c, state.c), jnp.where(m, new.h, state.h))
+  return new, jnp.where(m, out, 0.0)
+
+
+class LSTM(nn.Module):
+  """One LSTM cell, usable one step at a time (`__call__`) or over a padded sequence (`scan`)."""
+  features: int
+
+  def setup(self):
+    self.cell = nn.OptimizedLSTMCell(self.features)
+
+  def __call__(self, state: LSTMState, x: jax.Array,
+               mask: jax.Array | None = None) -> tuple[LSTMState, jax.Array]:
+    # x: (B, I) float32; mask: (B,) bool or None
+    return _masked_step(self.cell, state, x, mask)
+
+  def scan(self, state: LSTMState, xs: jax.Array, mask: jax.Array,
+           reverse: bool = False) -> tuple[LSTMState, jax.Array]:
+    # xs: (B, L, I) float32; mask: (B, L) bool. Returns the final state and outputs (B, L, H).
+    def body(cell, carry, inp):
+      x, m = inp
+      return _masked_step(cell, carry, x, m)
+
+    run = nn.scan(body, variable_broadcast="params", split_rngs={"params": False},
+                  in_axes=1, out_axes=1, reverse=reverse)
+    return run(self.cell, state, (xs, mask))
+
+
+class Encoded(NamedTuple):
+  outputs: jax.Array  # (B, L, H) float32, zeros at padding
+  final: LSTMState  # (B, H) each: last valid state, directions concatenated [fwd; bwd]
+
+
+class SeqEncoder(nn.Module):
+  """(Bi-)LSTM over a padded sequence. With masked updates the forward final state is the one at
+  each sequence's last valid position and the backward pass starts at it."""
+  hidden: int
+  bidirectional: bool = True
+
+  def setup(self):
+    if self.bidirectional and self.hidden % 2:
+      raise ValueError(f"bidirectional encoder needs an even hidden size, got {self.hidden}")
+    per_dir = self.hidden // 2 if self.bidirectional else self.hidden
+    self.fwd = LSTM(per_dir)
+    if self.bidirectional:
+      self.bwd = LSTM(per_dir)
+
+  def __call__(self, xs: jax.Array, mask: jax.Array) -> Encoded:
+    # xs: (B, L, I) float32; mask: (B, L) bool
+    b = xs.shape[0]
+    per_dir = self.hidden // 2 if self.bidirectional else self.hidden
+    f_state, f_out = self.fwd.scan(zero_state(b, per_dir), xs, mask)
+    if not self.bidirectional:
+      return Encoded(f_out, f_state)
+    b_state, b_out = self.bwd.scan(zero_state(b, per_dir), xs, mask, reverse=True)
+    final = LSTMState(jnp.concatenate([f_state.c, b_state.c], -1),
+                      jnp.concatenate([f_state.h, b_state.h], -1))
+    return Encoded(jnp.concatenate([f_out, b_out], -1), final)
+
+
+def reverse_valid(x: jax.Array, mask: jax.Array) -> jax.Array:
+  """Reverses each row's valid prefix (right-padded sequences); padding stays in place."""
+  # x: (B, L, ...) ; mask: (B, L) bool, True on a prefix
+  length = mask.sum(-1, keepdims=True)  # (B, 1)
+  pos = jnp.arange(mask.shape[1])[None, :]
+  idx = jnp.where(pos < length, length - 1 - pos, pos)  # (B, L)
+  idx = idx.reshape(idx.shape + (1,) * (x.ndim - 2))
+  return jnp.take_along_axis(x, idx, axis=1)
+
+
+def masked_max(x: jax.Array, mask: jax.Array) -> jax.Array:
+  """Max over axis 1 of the valid positions only; zeros for an all-padding row."""
+  # x: (B, L, H); mask: (B, L) bool
+  neg = jnp.finfo(x.dtype).min
+  m = jnp.where(mask[..., None], x, neg).max(axis=1)
+  return jnp.where(mask.any(axis=1)[:, None], m, 0.0)
+
+
+# --------------------------------------------------------------------------------------------------
+# Attention
+
+
+class Attended(NamedTuple):
+  context: jax.Array  # (..., C) weighted context
+  weights: jax.Array  # (..., N) attention weights, zero on masked positions
+  scores: jax.Array  # (..., N) raw (unmasked) scores ctx_j . W_in q
+  h_tilde: jax.Array | None  # (..., Q) tanh(W_out [c; q]) when tilde=True
+
+
+def masked_softmax(scores: jax.Array, mask: jax.Array | None) -> jax.Array:
+  """Softmax over the last axis with masked entries at zero weight; a fully masked row gives all
+  zeros (a large finite negative instead of -inf keeps it NaN-free, also in gradients)."""
+  if mask is None:
+    return jax.nn.softmax(scores, axis=-1)
+  w = jax.nn.softmax(jnp.where(mask, scores, jnp.finfo(scores.dtype).min), axis=-1)
+  return jnp.where(mask, w, 0.0)
+
+
+class SoftDotAttention(nn.Module):
+  """score_j = ctx_j . W_in q (REFERENCE A2). Leading axes of query/ctx are batch axes.
+
+  key_dim: if set, ctx is first projected to key_dim for scoring (the Speaker-Follower visual
+  attention, A4); the values are always the raw ctx. tilde: also return tanh(W_out [c; q]).
+  """
+  key_dim: int | None = None
+  tilde: bool = False
+
+  @nn.compact
+  def __call__(self, query: jax.Array, ctx: jax.Array,
+               mask: jax.Array | None = None) -> Attended:
+    # query: (..., Q) float32; ctx: (..., N, C) float32; mask: (..., N) bool or None
+    if self.key_dim is None:
+      keys = ctx
+    else:
+      keys = nn.Dense(self.key_dim, name="key")(ctx)
+    target = nn.Dense(keys.shape[-1], use_bias=False, name="w_in")(query)
+    scores = jnp.einsum("...nc,...c->...n", keys, target)
+    weights = masked_softmax(scores, mask)
+    context = jnp.einsum("...n,...nc->...c", weights, ctx)
+    h_tilde = None
+    if self.tilde:
+      h_tilde = jnp.tanh(nn.Dense(query.shape[-1], use_bias=False, name="w_out")(
+          jnp.concatenate([context, query], -1)))
+    return Attended(context, weights, scores, h_tilde)
+
+
+class Critic(nn.Module):
+  """Value head: Linear, ReLU, Dropout, Linear -> one scalar per sample (REFERENCE A2)."""
+  hidden: int
+  rate: float
+
+  @nn.compact
+  def __call__(self, h: jax.Array, deterministic: bool) -> jax.Array:
+    # h: (B, H) float32 -> (B,) float32
+    x = nn.relu(nn.Dense(self.hidden)(h))
+    x = nn.Dropout(self.rate)(x, deterministic=deterministic)
+    return nn.Dense(1)(x)[..., 0]
