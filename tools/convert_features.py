@@ -67,9 +67,14 @@ def _where(path: str, lineno: int, field: str | None = None) -> str:
   return f"{path}: line {lineno}" + (f", field {field!r}" if field else "")
 
 
+def _text(raw: bytes) -> str:
+  """A field for an error message: decoded leniently and cut short (ids are short, rows are not)."""
+  return raw[:40].decode("utf-8", "replace") + ("..." if len(raw) > 40 else "")
+
+
 def _parse_id(path: str, lineno: int, field: str, raw: bytes) -> str:
   if not _ID.fullmatch(raw):
-    raise ConversionError(f"{_where(path, lineno, field)}: {raw[:40]!r} is not a valid id"
+    raise ConversionError(f"{_where(path, lineno, field)}: {_text(raw)!r} is not a valid id"
                           " (letters, digits, '_' or '-')")
   return raw.decode("ascii")
 
@@ -77,9 +82,9 @@ def _parse_id(path: str, lineno: int, field: str, raw: bytes) -> str:
 def _parse_uint(path: str, lineno: int, field: str, raw: bytes) -> int:
   lo, hi = _LIMITS[field]
   if not _UINT.fullmatch(raw):
-    hint = " (the official TSV has no header line)" if lineno == 1 and raw.isalpha() else ""
+    hint = " (the official TSV has no header line)" if lineno == 1 and raw[:1].isalpha() else ""
     raise ConversionError(
-        f"{_where(path, lineno, field)}: {raw[:40]!r} is not a non-negative integer{hint}")
+        f"{_where(path, lineno, field)}: {_text(raw)!r} is not a non-negative integer{hint}")
   value = int(raw)
   if not lo <= value <= hi:
     raise ConversionError(
@@ -114,6 +119,22 @@ def iter_headers(path: str, progress: Callable[[int], None] | None = None
           image_h=_parse_uint(path, lineno, "image_h", fields[3]),
           vfov=_parse_uint(path, lineno, "vfov", fields[4]))
       yield header, fields[5]
+
+
+def _check_encoded_length(path: str, header: RowHeader, text: bytes, dim: int) -> None:
+  """Pass-1 size check from the base64 length alone, so a wrong --dim fails before pass 2."""
+  expected = NUM_VIEWS * dim * 4
+  if len(text) == 4 * -(-expected // 3):
+    return
+  decoded = len(text) // 4 * 3 - text[-2:].count(b"=") if len(text) % 4 == 0 else None
+  hint = ""
+  if decoded and decoded % (NUM_VIEWS * 4) == 0:
+    hint = f"; that is dim {decoded // (NUM_VIEWS * 4)}, pass --dim if that is intended"
+  size = f"decodes to {decoded} bytes" if decoded is not None else (
+      f"has {len(text)} base64 characters (not a multiple of 4)")
+  raise ConversionError(
+      f"{_where(path, header.lineno, 'features')} ({header.key}): {size}, expected {NUM_VIEWS} x"
+      f" {dim} float32 = {expected}{hint}")
 
 
 def decode_features(path: str, header: RowHeader, text: bytes, dim: int,
@@ -183,14 +204,15 @@ def _included_viewpoints(connectivity: str) -> dict[str, frozenset[str]]:
   return {g.scan: frozenset(g.viewpoints) for g in graphs}
 
 
-def plan_rows(path: str, included: dict[str, frozenset[str]] | None, allow_missing: bool,
-              progress: bool = True) -> Plan:
+def plan_rows(path: str, dim: int, included: dict[str, frozenset[str]] | None,
+              allow_missing: bool, progress: bool = True) -> Plan:
   """Pass 1: checks everything but the features and decides the store rows."""
   first_line: dict[str, int] = {}
   lines, keys, unknown = [], [], []
   with tqdm(total=os.path.getsize(path), unit="B", unit_scale=True, desc="pass 1/2 ids",
             file=sys.stderr, disable=not progress) as bar:
-    for header, _ in iter_headers(path, progress=bar.update):
+    for header, text in iter_headers(path, progress=bar.update):
+      _check_encoded_length(path, header, text, dim)
       k = header.key
       if k in first_line:
         raise ConversionError(
@@ -290,7 +312,7 @@ def convert(tsv: str, out: str, connectivity: str | None = None, dtype: str = "f
     raise ConversionError(f"{tsv}: TSV file not found")
   check_store_target(out, overwrite)  # refuse a taken output before the slow passes
   included = _included_viewpoints(connectivity) if connectivity is not None else None
-  plan = plan_rows(tsv, included, allow_missing, progress)
+  plan = plan_rows(tsv, dim, included, allow_missing, progress)
   for w in plan.warnings:
     print(f"convert_features: warning: {w}", file=sys.stderr)
   parent = os.path.dirname(os.path.abspath(out))

@@ -1,0 +1,187 @@
+"""The EnvDrop speaker s: (E, A) -> X (REFERENCE A3), as pure functions of a parameter pytree.
+
+Token convention (the data layer's): [BOS] + words + [EOS] + PAD..., BOS = vocab_size - 1. Per-token
+outputs of `teacher_force` and of `sample` / `greedy` are (B, L-1), aligned with tokens[:, 1:], so a
+decoded instruction can be fed straight back to `teacher_force` or to a follower's `encode`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from cccjax.constants import ANGLE_FEAT_DIM, EOS, NUM_VIEWS, PAD, UNK
+from cccjax.models.layers import (FeatureDropout, LSTM, LSTMState, ModelConfig, SeqEncoder,
+                                  SoftDotAttention, check_view_dim, rngs_for, zero_state)
+
+
+class Decoded(NamedTuple):
+  tokens: jax.Array  # (B, Lmax) int32: BOS, words, EOS, then PAD
+  tok_mask: jax.Array  # (B, Lmax) bool: True from BOS up to and including the first EOS
+  logp: jax.Array  # (B, Lmax-1) float32 log-prob of tokens[:, 1:], 0 where masked
+  mask: jax.Array  # (B, Lmax-1) bool = tok_mask[:, 1:]
+  entropy: jax.Array  # (B, Lmax-1) float32 entropy of each step's distribution, 0 where masked
+
+
+class SpeakerModule(nn.Module):
+  cfg: ModelConfig
+  feat_dim: int  # F, visual dims per view
+
+  def setup(self):
+    c = self.cfg
+    self.drop = nn.Dropout(c.speaker_dropout)
+    self.feat_drop = FeatureDropout(self.feat_dim, c.feat_dropout)
+    self.act_enc = SeqEncoder(c.hidden, bidirectional=True)
+    self.view_att = SoftDotAttention(tilde=True)
+    self.post_enc = SeqEncoder(c.hidden, bidirectional=True)
+    self.embed = nn.Embed(c.vocab_size, c.wemb)
+    self.dec_lstm = LSTM(c.hidden)
+    self.mem_att = SoftDotAttention(tilde=True)
+    self.proj = nn.Dense(c.vocab_size)
+
+  def encode(self, pano, act, route_mask, train: bool = False, env_mask=None):
+    # pano: (B, T, 36, D); act: (B, T, D) zeros at STOP; route_mask: (B, T) bool; env_mask: (B, F)
+    det = not train
+    check_view_dim(pano, self.feat_dim, "pano")
+    pano = self.feat_drop(pano, det, env_mask)
+    act = self.feat_drop(act, det, env_mask)
+    ctx = self.drop(self.act_enc(act, route_mask).outputs, deterministic=det)  # (B, T, H)
+    # At each step, the action context attends over that step's 36 views.
+    x = self.view_att(ctx, pano).h_tilde
+    x = self.drop(x, deterministic=det)
+    memory = self.drop(self.post_enc(x, route_mask).outputs, deterministic=det)
+    return memory, route_mask
+
+  def _readout(self, h, memory, mem_mask, det: bool):
+    # h: (B, ..., H) decoder LSTM outputs -> logits (B, ..., V)
+    h = self.drop(h, deterministic=det)
+    if h.ndim == 3:  # (B, L, H): every position attends over the same memory (einsum broadcasts)
+      memory, mem_mask = memory[:, None], mem_mask[:, None]
+    x = self.mem_att(h, memory, mem_mask).h_tilde
+    return self.proj(self.drop(x, deterministic=det))
+
+  def decode_step(self, carry: LSTMState, prev_token, memory, mem_mask, train: bool = False):
+    # prev_token: (B,) int32; memory: (B, T, H); mem_mask: (B, T) -> carry, logits (B, V)
+    det = not train
+    x = self.drop(self.embed(prev_token), deterministic=det)
+    carry, h = self.dec_lstm(carry, x)
+    return carry, self._readout(h, memory, mem_mask, det)
+
+  def teacher_force(self, memory, mem_mask, tokens, tok_mask, train: bool = False):
+    # tokens: (B, L) int32; tok_mask: (B, L) bool -> logp (B, L-1), mask (B, L-1)
+    det = not train
+    inp, target = tokens[:, :-1], tokens[:, 1:]
+    x = self.drop(self.embed(inp), deterministic=det)
+    b = tokens.shape[0]
+    # h0 = c0 = 0 (A3); masked steps keep the carry, and their outputs are masked out below.
+    _, hs = self.dec_lstm.scan(zero_state(b, self.cfg.hidden), x, tok_mask[:, :-1])
+    logp_all = jax.nn.log_softmax(self._readout(hs, memory, mem_mask, det), axis=-1)
+    logp = jnp.take_along_axis(logp_all, target[..., None], axis=-1)[..., 0]
+    mask = tok_mask[:, 1:]
+    return jnp.where(mask, logp, 0.0), mask
+
+
+def _init_all(module: SpeakerModule, pano, act, route_mask, tokens, tok_mask):
+  memory, mem_mask = module.encode(pano, act, route_mask)
+  module.decode_step(zero_state(tokens.shape[0], module.cfg.hidden), tokens[:, 0], memory, mem_mask)
+  return module.teacher_force(memory, mem_mask, tokens, tok_mask)
+
+
+def _safe_entropy(logp: jax.Array) -> jax.Array:
+  # -sum p log p over the last axis, with 0 log 0 = 0 for the -inf (forbidden) entries.
+  p = jnp.exp(logp)
+  return -jnp.sum(jnp.where(p > 0, p * logp, 0.0), axis=-1)
+
+
+@dataclasses.dataclass(frozen=True)
+class Speaker:
+  """The pure interface of the speaker; `module` is the underlying Flax module."""
+  module: SpeakerModule
+
+  @property
+  def bos(self) -> int:
+    return self.module.cfg.bos
+
+  def init(self, rng: jax.Array):
+    d = self.module.feat_dim + ANGLE_FEAT_DIM
+    tokens = jnp.array([[self.bos, EOS]], jnp.int32)
+    return self.module.init(rng, jnp.zeros((1, 1, NUM_VIEWS, d)), jnp.zeros((1, 1, d)),
+                            jnp.ones((1, 1), bool), tokens, tokens != PAD, method=_init_all)
+
+  def init_carry(self, batch: int) -> LSTMState:
+    return zero_state(batch, self.module.cfg.hidden)
+
+  def encode(self, params, pano: jax.Array, act: jax.Array, route_mask: jax.Array,
+             rng: jax.Array | None = None, train: bool = False,
+             env_mask: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+    # -> memory (B, T, H) float32, mem_mask (B, T) bool
+    return self.module.apply(params, pano, act, route_mask, train, env_mask, method="encode",
+                             rngs=rngs_for(rng, train))
+
+  def decode_step(self, params, carry: LSTMState, prev_token: jax.Array, memory: jax.Array,
+                  mem_mask: jax.Array, rng: jax.Array | None = None,
+                  train: bool = False) -> tuple[LSTMState, jax.Array]:
+    # -> carry, logits (B, V) float32 (unmasked: UNK is only forbidden when decoding)
+    return self.module.apply(params, carry, prev_token, memory, mem_mask, train,
+                             method="decode_step", rngs=rngs_for(rng, train))
+
+  def teacher_force(self, params, memory: jax.Array, mem_mask: jax.Array, tokens: jax.Array,
+                    tok_mask: jax.Array, rng: jax.Array | None = None,
+                    train: bool = False) -> tuple[jax.Array, jax.Array]:
+    # -> per-token log P(tokens[:, 1:] | tokens[:, :-1], route) (B, L-1), its mask (B, L-1)
+    return self.module.apply(params, memory, mem_mask, tokens, tok_mask, train,
+                             method="teacher_force", rngs=rngs_for(rng, train))
+
+  def decode(self, params, memory: jax.Array, mem_mask: jax.Array, rng: jax.Array | None,
+             max_len: int, greedy: bool, train: bool = False) -> Decoded:
+    """Samples (or takes the argmax of) max_len - 1 words after BOS with a fixed-length lax.scan."""
+    b = memory.shape[0]
+    vocab = self.module.cfg.vocab_size
+    # UNK is forbidden as in EnvDrop. Choice (paper silent): PAD and BOS too, so that tok_mask is exactly
+    # "not PAD" and BOS appears only first.
+    banned = jnp.zeros((vocab,), bool).at[jnp.array([PAD, UNK, self.bos])].set(True)
+    if rng is None:
+      if not greedy or train:
+        raise ValueError("sampling or train=True decoding needs an rng")
+      rng = jax.random.key(0)  # unused: greedy, no dropout
+
+    def body(carry, t):
+      lstm, prev, done = carry
+      key = jax.random.fold_in(rng, t)
+      lstm, logits = self.decode_step(params, lstm, prev, memory, mem_mask,
+                                      jax.random.fold_in(key, 0), train)
+      logp_all = jax.nn.log_softmax(jnp.where(banned, -jnp.inf, logits), axis=-1)
+      if greedy:
+        tok = jnp.argmax(logp_all, axis=-1)
+      else:
+        tok = jax.random.categorical(jax.random.fold_in(key, 1), logp_all, axis=-1)
+      tok = tok.astype(jnp.int32)
+      valid = ~done
+      logp = jnp.take_along_axis(logp_all, tok[:, None], axis=-1)[:, 0]
+      out = (jnp.where(valid, tok, PAD), valid, jnp.where(valid, logp, 0.0),
+             jnp.where(valid, _safe_entropy(logp_all), 0.0))
+      return (lstm, out[0], done | (tok == EOS)), out
+
+    start = (self.init_carry(b), jnp.full((b,), self.bos, jnp.int32), jnp.zeros((b,), bool))
+    # Choice (paper silent): a row that never emits EOS within max_len is not cut with a forced EOS.
+    _, (toks, valid, logp, ent) = jax.lax.scan(body, start, jnp.arange(max_len - 1))
+    toks, valid, logp, ent = (x.T for x in (toks, valid, logp, ent))  # time-major -> (B, Lmax-1)
+    tokens = jnp.concatenate([jnp.full((b, 1), self.bos, jnp.int32), toks], axis=1)
+    tok_mask = jnp.concatenate([jnp.ones((b, 1), bool), valid], axis=1)
+    return Decoded(tokens, tok_mask, logp, valid, ent)
+
+  def sample(self, params, memory, mem_mask, rng: jax.Array, max_len: int,
+             train: bool = False) -> Decoded:
+    return self.decode(params, memory, mem_mask, rng, max_len, greedy=False, train=train)
+
+  def greedy(self, params, memory, mem_mask, max_len: int, rng: jax.Array | None = None,
+             train: bool = False) -> Decoded:
+    return self.decode(params, memory, mem_mask, rng, max_len, greedy=True, train=train)
+
+
+def make_speaker(cfg: ModelConfig, feat_dim: int) -> Speaker:
+  return Speaker(SpeakerModule(cfg, feat_dim))

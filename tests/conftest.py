@@ -1,0 +1,58 @@
+"""Shared fixtures: the real R2R data (skipped when absent) and its graphs, loaded once."""
+
+import os
+import warnings
+
+import pytest
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+R2R_DIR = os.path.join(os.path.dirname(REPO), "shared", "data", "r2r")
+
+
+def _need_r2r():
+  if not os.path.isdir(os.path.join(R2R_DIR, "connectivity")):
+    pytest.skip(f"real R2R data not found at {R2R_DIR} (expected ../shared/data/r2r beside the repo)")
+
+
+@pytest.fixture(scope="session")
+def r2r_dir():
+  _need_r2r()
+  return R2R_DIR
+
+
+@pytest.fixture(scope="session")
+def r2r_graphs(r2r_dir, tmp_path_factory):
+  """(arrays, index) for all 90 real scans."""
+  from cccjax.data import graphs
+  return graphs.load_graphs(os.path.join(r2r_dir, "connectivity"),
+                            cache_dir=str(tmp_path_factory.mktemp("graph-cache")))
+
+
+@pytest.fixture(scope="session")
+def r2r_vocab(r2r_dir):
+  from cccjax.data import vocab
+  return vocab.load_vocab(os.path.join(r2r_dir, "vocab", "train_vocab.txt"))
+
+
+@pytest.fixture(scope="session")
+def r2r_episodes(r2r_dir, r2r_graphs, r2r_vocab):
+  """split -> Episodes, loaded lazily."""
+  from cccjax.data import r2r
+  cache = {}
+
+  def get(split):
+    if split not in cache:
+      with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the counted truncation warning
+        cache[split] = r2r.load_episodes(
+            os.path.join(r2r_dir, "annotations", f"R2R_{split}.json"), r2r_graphs[1], r2r_vocab)
+    return cache[split]
+  return get
+
+
+@pytest.fixture(scope="session")
+def r2r_world(r2r_graphs):
+  from cccjax import sim
+  from cccjax.data import graphs
+  arrays, index = r2r_graphs
+  return sim.make_world(graphs.with_feature_rows(arrays, index, None))
