@@ -282,26 +282,36 @@ def load_graphs(connectivity_dir: str, scans: Sequence[str] | None = None,
   return arrays, index
 
 
-def with_feature_rows(arrays: Mapping[str, np.ndarray], index: GraphIndex,
-                      row_of: Mapping[str, int] | None) -> Graphs:
-  """Attaches feature-store rows and moves the tensors to device as a `Graphs` pytree.
+def feature_row_table(arrays: Mapping[str, np.ndarray], index: GraphIndex,
+                      row_of: Mapping[str, int] | None) -> np.ndarray:
+  """(S, N) int32 feature-store row of every viewpoint; zeros when `row_of` is None (F = 0).
 
-  `row_of` maps "<scan>/<viewpoint>" to a row; None means no visual features (F = 0). Every
-  included viewpoint must have a row: an agent can walk anywhere, so a gap is an error here,
-  not a silent zero vector later.
+  Every included viewpoint must have a row: an agent can walk anywhere, so a gap is an error
+  here, not a silent zero vector later.
   """
   feat_row = np.zeros_like(arrays["feat_row"])
-  if row_of is not None:
-    missing = []
-    for s, (scan, vps) in enumerate(zip(index.scans, index.viewpoints)):
-      for n, vp in enumerate(vps):
-        r = row_of.get(f"{scan}/{vp}")
-        if r is None:
-          missing.append(f"{scan}/{vp}")
-        else:
-          feat_row[s, n] = r
-    if missing:
-      raise GraphError(f"feature store has no row for {len(missing)} viewpoint(s) of the graphs,"
-                       f" e.g. {missing[:3]}")
+  if row_of is None:
+    return feat_row
+  missing = []
+  for s, (scan, vps) in enumerate(zip(index.scans, index.viewpoints)):
+    for n, vp in enumerate(vps):
+      r = row_of.get(f"{scan}/{vp}")
+      if r is None:
+        missing.append(f"{scan}/{vp}")
+      else:
+        feat_row[s, n] = r
+  if missing:
+    raise GraphError(f"feature store has no row for {len(missing)} viewpoint(s) of the graphs,"
+                     f" e.g. {missing[:3]}")
+  return feat_row
+
+
+def to_device(arrays: Mapping[str, np.ndarray], feat_row: np.ndarray) -> Graphs:
   fields = dict(arrays, feat_row=feat_row)
-  return Graphs(**{k: jax.numpy.asarray(v) for k, v in fields.items()})
+  return Graphs(**{k: jax.numpy.asarray(fields[k]) for k in Graphs.__dataclass_fields__})
+
+
+def with_feature_rows(arrays: Mapping[str, np.ndarray], index: GraphIndex,
+                      row_of: Mapping[str, int] | None) -> Graphs:
+  """Attaches feature-store rows and moves the tensors to device as a `Graphs` pytree."""
+  return to_device(arrays, feature_row_table(arrays, index, row_of))

@@ -1,0 +1,74 @@
+"""One call from a data directory in the R2R layout to everything the simulator and agents need.
+
+Layout (real R2R and the synthetic world alike):
+  DIR/connectivity/<scan>_connectivity.json   DIR/annotations/R2R_<split>.json
+  DIR/vocab/train_vocab.txt                   DIR/features/ (optional feature store)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import warnings
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from cccjax.data import features as feature_store
+from cccjax.data import graphs, r2r, vocab
+
+
+@dataclasses.dataclass(frozen=True)
+class Dataset:
+  root: str
+  arrays: Mapping[str, np.ndarray]  # padded graph tensors (numpy)
+  index: graphs.GraphIndex
+  vocab: vocab.Vocab
+  splits: Mapping[str, r2r.Episodes]
+  features: np.ndarray | None  # (R, 36, F) memory-mapped store, None for angle features only
+  feat_row: np.ndarray  # (S, N) int32 store row of every viewpoint
+
+  @property
+  def feature_dim(self) -> int:
+    return 0 if self.features is None else int(self.features.shape[-1])
+
+  def graphs(self) -> graphs.Graphs:
+    return graphs.to_device(self.arrays, self.feat_row)
+
+  def split_scans(self, split: str) -> list[str]:
+    return sorted({self.index.scans[s] for s in self.splits[split].scan})
+
+
+def resolve_features(root: str, features: str | None) -> str | None:
+  """'auto' -> DIR/features when present; 'none'/None -> no visual features; else a store path."""
+  if features in (None, "none"):
+    return None
+  if features == "auto":
+    path = os.path.join(root, "features")
+    return path if os.path.exists(os.path.join(path, feature_store.INDEX_FILE)) else None
+  if not os.path.exists(features):
+    raise FileNotFoundError(f"{features}: feature store not found")
+  return features
+
+
+def load_dataset(root: str, splits: Sequence[str] = r2r.SPLITS, features: str | None = "auto",
+                 cache_dir: str | None = None, vocab_file: str = "train_vocab.txt",
+                 quiet_truncation: bool = True) -> Dataset:
+  if not os.path.isdir(root):
+    raise FileNotFoundError(f"{root}: data directory not found")
+  arrays, index = graphs.load_graphs(os.path.join(root, "connectivity"), cache_dir=cache_dir)
+  voc = vocab.load_vocab(os.path.join(root, "vocab", vocab_file))
+  episodes = {}
+  for split in splits:
+    path = os.path.join(root, "annotations", f"R2R_{split}.json")
+    with warnings.catch_warnings():
+      if quiet_truncation:  # the count is kept on Episodes.num_truncated
+        warnings.simplefilter("ignore")
+      episodes[split] = r2r.load_episodes(path, index, voc)
+  store_path = resolve_features(root, features)
+  feats, rows = None, None
+  if store_path is not None:
+    store = feature_store.open_store(store_path)
+    feats, rows = store.features, store.row
+  return Dataset(root=root, arrays=arrays, index=index, vocab=voc, splits=episodes,
+                 features=feats, feat_row=graphs.feature_row_table(arrays, index, rows))

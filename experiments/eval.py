@@ -1,0 +1,103 @@
+"""Evaluate navigation agents on an R2R-layout split, or score a trajectory file.
+
+  python -m experiments.eval --agent {stop,shortest,random} --data_dir DIR --split SPLIT \
+      --out TRAJ.json --metrics-out M.json [--seed S]
+  python -m experiments.eval --score TRAJ.json --data_dir DIR --split SPLIT --metrics-out M.json
+
+The metrics file is one JSON object: ne, sr, osr, spl, tl, ndtw, sdtw, cls, n (rates as fractions).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import jax
+import numpy as np
+
+from cccjax import baselines, metrics, sim
+from cccjax.constants import NUM_HEADINGS, VIEW_STEP, LEVEL_ROW
+from cccjax.data import dataset as dataset_lib
+
+DEFAULT_CACHE = os.path.join(os.path.expanduser("~"), ".cache", "cccjax")
+METRIC_KEYS = ("ne", "sr", "osr", "spl", "tl", "ndtw", "sdtw", "cls", "n")
+
+
+class UsageError(Exception):
+  """Bad command-line input: reported as one line, exit code 2."""
+
+
+def parse_args(argv):
+  p = argparse.ArgumentParser(prog="python -m experiments.eval", description=__doc__,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+  what = p.add_mutually_exclusive_group(required=True)
+  what.add_argument("--agent", choices=baselines.AGENTS, help="a baseline agent to run")
+  what.add_argument("--score", metavar="TRAJ.json", help="score an R2R trajectory file")
+  p.add_argument("--data_dir", required=True, help="directory in the R2R layout")
+  p.add_argument("--split", default="val_unseen")
+  p.add_argument("--out", help="trajectory file to write (with --agent)")
+  p.add_argument("--metrics-out", dest="metrics_out", help="metrics JSON to write")
+  p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--cache_dir", default=DEFAULT_CACHE)
+  return p.parse_args(argv)
+
+
+def walk_headings(walk: baselines.Walk) -> tuple[np.ndarray, np.ndarray]:
+  views = np.asarray(walk.views)
+  return ((views % NUM_HEADINGS) * VIEW_STEP, (views // NUM_HEADINGS - LEVEL_ROW) * VIEW_STEP)
+
+
+def per_episode_metrics(ds: dataset_lib.Dataset, split: str, nodes, valid) -> dict:
+  e = ds.splits[split]
+  return jax.device_get(jax.jit(metrics.navigation_metrics)(
+      ds.arrays["dist"], e.scan, nodes, valid, e.start, e.goal, e.path, e.path_len))
+
+
+def write_metrics(path: str | None, summary: dict) -> None:
+  print(json.dumps({k: summary[k] for k in METRIC_KEYS}))
+  if path:
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    with open(path, "w") as f:
+      json.dump({k: summary[k] for k in METRIC_KEYS}, f, indent=1)
+
+
+def run_agent(ds: dataset_lib.Dataset, split: str, agent: str, seed: int, out: str | None):
+  e = ds.splits[split]
+  world = sim.make_world(ds.graphs(), None)  # baselines do not look
+  walk = jax.device_get(baselines.run_baseline_jit(
+      world, e.take(np.arange(len(e))), agent, jax.random.key(seed)))
+  if out:
+    heading, elevation = walk_headings(walk)
+    metrics.write_trajectories(out, e.instr_ids, metrics.trajectories_from_rollout(
+        ds.index, e.scan, walk.nodes, walk.valid, heading, elevation))
+  return metrics.summarize(per_episode_metrics(ds, split, walk.nodes, walk.valid))
+
+
+def main(argv=None) -> int:
+  args = parse_args(argv)
+  try:
+    if not os.path.isdir(args.data_dir):
+      raise UsageError(f"--data_dir {args.data_dir}: directory not found")
+    if args.score and not os.path.exists(args.score):
+      raise UsageError(f"--score {args.score}: file not found")
+    ds = dataset_lib.load_dataset(args.data_dir, splits=[args.split], features="none",
+                                  cache_dir=args.cache_dir)
+    if not ds.splits[args.split].has_goal:
+      raise UsageError(f"split {args.split!r} has no goals (R2R test): score it on the server")
+    if args.agent:
+      summary = run_agent(ds, args.split, args.agent, args.seed, args.out)
+    else:
+      _, summary = metrics.score_trajectory_file(
+          args.score, ds.splits[args.split], ds.index, ds.arrays["dist"],
+          nbr=ds.arrays["nbr"], nbr_mask=ds.arrays["nbr_mask"])
+  except (UsageError, ValueError, FileNotFoundError) as err:
+    print(f"error: {err}", file=sys.stderr)
+    return 2
+  write_metrics(args.metrics_out, summary)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
