@@ -1,5 +1,8 @@
 """A pure-JAX navigation simulator over padded graph tensors.
 
+Every function works on any leading batch shape (a scalar episode included), so per-episode code
+can be vmapped and batched code called directly.
+
 Everything is a gather on `Graphs` and the feature table, batched over episodes from any mix of
 scans, so one compile serves every batch. The agent's camera is discretised (REFERENCE C6): its
 state is a view index 0..35 = heading column + 12 * elevation row.
@@ -127,20 +130,19 @@ def view_features(world: World, scan, node):
 def observe(world: World, state: SimState) -> PanoObs:
   g = world.graphs
   s, n = state.scan, state.node
-  B, K = s.shape[0], g.num_slots
   visual = view_features(world, s, n)  # (B, 36, F)
   pano = jnp.concatenate([visual, jnp.asarray(_PANO_ANGLES)[state.view]], axis=-1)
   nview = g.nbr_view[s, n]  # (B, K)
   mask = g.nbr_mask[s, n]
-  cand_vis = jnp.take_along_axis(visual, nview[..., None], axis=1)  # (B, K, F)
-  rel_h = g.nbr_heading[s, n] - view_heading(state.view)[:, None]
+  cand_vis = jnp.take_along_axis(visual, nview[..., None], axis=-2)  # (B, K, F)
+  rel_h = g.nbr_heading[s, n] - view_heading(state.view)[..., None]
   cand = jnp.concatenate([cand_vis, angle_feature(rel_h, g.nbr_elevation[s, n])], axis=-1)
   cand = jnp.where(mask[..., None], cand, 0.0)
-  stop = jnp.zeros((B, 1, cand.shape[-1]), cand.dtype)
+  stop = jnp.zeros(cand.shape[:-2] + (1, cand.shape[-1]), cand.dtype)
   return PanoObs(
-      pano=pano, cand=jnp.concatenate([cand, stop], axis=1),
-      cand_mask=jnp.concatenate([mask, jnp.ones((B, 1), bool)], axis=1),
-      cand_view=jnp.concatenate([nview, state.view[:, None]], axis=1),
+      pano=pano, cand=jnp.concatenate([cand, stop], axis=-2),
+      cand_mask=jnp.concatenate([mask, jnp.ones(mask.shape[:-1] + (1,), bool)], axis=-1),
+      cand_view=jnp.concatenate([nview, state.view[..., None]], axis=-1),
       heading_feat=angle_feature(view_heading(state.view), view_elevation(state.view)))
 
 
@@ -184,9 +186,9 @@ def _relative(world: World, state: SimState):
   relative to the camera."""
   g = world.graphs
   s, n = state.scan, state.node
-  rel_h = g.nbr_heading[s, n] - view_heading(state.view)[:, None]
+  rel_h = g.nbr_heading[s, n] - view_heading(state.view)[..., None]
   rel_h = (rel_h + math.pi) % (2 * math.pi) - math.pi
-  rel_e = g.nbr_elevation[s, n] - view_elevation(state.view)[:, None]
+  rel_e = g.nbr_elevation[s, n] - view_elevation(state.view)[..., None]
   return rel_h, rel_e
 
 
@@ -202,7 +204,7 @@ def _forward_slot(world: World, state: SimState):
 
 def observe_low(world: World, state: SimState) -> LowObs:
   visual = view_features(world, state.scan, state.node)
-  front_vis = jnp.take_along_axis(visual, state.view[:, None, None], axis=1)[:, 0]
+  front_vis = jnp.take_along_axis(visual, state.view[..., None, None], axis=-2)[..., 0, :]
   front = jnp.concatenate(
       [front_vis, angle_feature(jnp.zeros_like(state.view, jnp.float32),
                                 view_elevation(state.view))], axis=-1)
@@ -242,9 +244,8 @@ def teacher_action_low(world: World, state: SimState):
   slot = jnp.minimum(target, K - 1)
   rel_h, rel_e = _relative(world, state)
   _, _, visible = _forward_slot(world, state)
-  th = jnp.take_along_axis(rel_h, slot[:, None], 1)[:, 0]
-  te = jnp.take_along_axis(rel_e, slot[:, None], 1)[:, 0]
-  seen = jnp.take_along_axis(visible, slot[:, None], 1)[:, 0]
+  pick = lambda x: jnp.take_along_axis(x, slot[..., None], -1)[..., 0]
+  th, te, seen = pick(rel_h), pick(rel_e), pick(visible)
   row = state.view // NUM_HEADINGS
   thirty = VIEW_STEP * (1 + 1e-4)
   in_view = jnp.where(th > thirty, LOW_RIGHT, jnp.where(

@@ -16,7 +16,6 @@ import pytest
 from cccjax.data.features import FeatureStoreError, StoreWriter, open_store
 from tools import convert_features as cf
 
-REAL_CONNECTIVITY = "/work/shared/data/r2r/connectivity"
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
@@ -278,14 +277,14 @@ def test_bad_connectivity_dir_exits_2(tmp_path, capsys, small):
   assert rc == 2 and "--connectivity" in err and "does not exist" in err
 
 
-@pytest.mark.skipif(not os.path.isdir(REAL_CONNECTIVITY),
-                    reason=f"real R2R connectivity graphs not present at {REAL_CONNECTIVITY}")
-def test_real_graph_of_one_scan(tmp_path, capsys):
-  # The smallest real scan that has an excluded viewpoint, copied alone into a graph dir.
-  files = sorted((os.path.getsize(os.path.join(REAL_CONNECTIVITY, f)), f)
-                 for f in os.listdir(REAL_CONNECTIVITY) if f.endswith("_connectivity.json"))
+def test_real_graph_of_one_scan(tmp_path, capsys, r2r_dir):
+  # The smallest real scan that has an excluded viewpoint, copied alone into a graph dir
+  # (r2r_dir skips, naming the path, when the real data is absent).
+  real = os.path.join(r2r_dir, "connectivity")
+  files = sorted((os.path.getsize(os.path.join(real, f)), f)
+                 for f in os.listdir(real) if f.endswith("_connectivity.json"))
   for _, name in files:
-    with open(os.path.join(REAL_CONNECTIVITY, name)) as f:
+    with open(os.path.join(real, name)) as f:
       records = json.load(f)
     if not all(r["included"] for r in records):
       break
@@ -294,7 +293,7 @@ def test_real_graph_of_one_scan(tmp_path, capsys):
   scan = name[:-len("_connectivity.json")]
   d = tmp_path / "graphs"
   d.mkdir()
-  shutil.copy(os.path.join(REAL_CONNECTIVITY, name), d / name)
+  shutil.copy(os.path.join(real, name), d / name)
   included = [(scan, r["image_id"]) for r in records if r["included"]]
   excluded = next(r["image_id"] for r in records if not r["included"])
   tsv, _ = _coverage_tsv(tmp_path, included)

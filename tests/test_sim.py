@@ -176,3 +176,17 @@ def test_low_level_teacher_reaches_goals(r2r_world, r2r_episodes):
                 for u, v in zip(w.nodes[i, 1:], w.nodes[i, :-1]) if u != v]
     assert any(off_path), e.instr_ids[i]
   print(f"low-level teacher: {int((~reached).sum())} of {len(e)} val_unseen episodes unreachable")
+
+
+def test_per_episode_vmap_equals_batched(r2r_world, r2r_episodes):
+  e = r2r_episodes("val_seen")
+  b = e.take(np.arange(0, 400, 50))
+  st = sim.reset(r2r_world, b["scan"], b["start"], b["heading"], b["goal"])
+  for fn in (sim.observe, sim.observe_low, sim.teacher_action, sim.teacher_action_low):
+    batched = fn(r2r_world, st)
+    mapped = jax.vmap(fn, in_axes=(None, 0))(r2r_world, st)
+    for x, y in zip(jax.tree.leaves(batched), jax.tree.leaves(mapped)):
+      np.testing.assert_array_equal(x, y)
+  a = sim.teacher_action(r2r_world, st)
+  np.testing.assert_array_equal(jax.vmap(sim.step, in_axes=(None, 0, 0))(r2r_world, st, a).node,
+                                sim.step(r2r_world, st, a).node)

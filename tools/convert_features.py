@@ -104,7 +104,7 @@ def iter_headers(path: str, progress: Callable[[int], None] | None = None
       if progress is not None:
         progress(len(raw))
       line = raw.rstrip(b"\r\n")
-      if not line.strip():
+      if not line or line.isspace():  # isspace: no copy of a 400 kB line
         continue
       fields = line.split(b"\t")
       if len(fields) != len(FIELDS):

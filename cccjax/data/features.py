@@ -152,8 +152,9 @@ class StoreWriter:
   """
 
   def __init__(self, path: str, keys: Sequence[str], dim: int, dtype: str = "float16",
-               source: str = "", overwrite: bool = False):
+               source: str = "", overwrite: bool = False, flush_rows: int = 256):
     self.path = os.path.abspath(path)
+    self.flush_rows = max(1, int(flush_rows))
     self.keys = list(keys)
     self.dim = int(dim)
     self.dtype = np.dtype(dtype)
@@ -199,6 +200,8 @@ class StoreWriter:
           f" expected {(NUM_VIEWS, self.dim)}")
     self._array[self._written] = values
     self._written += 1
+    if self._written % self.flush_rows == 0:
+      self._array.flush()  # bounds the dirty pages a multi-GB store piles up in memory
 
   def commit(self) -> None:
     """Flushes the array, writes index.json and moves the store into place."""
