@@ -53,7 +53,12 @@ def resolve_features(root: str, features: str | None) -> str | None:
 
 def load_dataset(root: str, splits: Sequence[str] = r2r.SPLITS, features: str | None = "auto",
                  cache_dir: str | None = None, vocab_file: str = "train_vocab.txt",
-                 quiet_truncation: bool = True) -> Dataset:
+                 quiet_truncation: bool = True, tfds_dir: str | None = None) -> Dataset:
+  """Graphs (cached), vocabulary, episodes of `splits` and the feature store of a data directory.
+
+  With `tfds_dir`, the splits are read through the prepared TFDS dataset (`tfds_r2r`), else
+  straight from the JSON files; both give identical episodes.
+  """
   if not os.path.isdir(root):
     raise FileNotFoundError(f"{root}: data directory not found")
   arrays, index = graphs.load_graphs(os.path.join(root, "connectivity"), cache_dir=cache_dir)
@@ -64,7 +69,11 @@ def load_dataset(root: str, splits: Sequence[str] = r2r.SPLITS, features: str | 
     with warnings.catch_warnings():
       if quiet_truncation:  # the count is kept on Episodes.num_truncated
         warnings.simplefilter("ignore")
-      episodes[split] = r2r.load_episodes(path, index, voc)
+      if tfds_dir is None:
+        episodes[split] = r2r.load_episodes(path, index, voc)
+      else:
+        from cccjax.data import tfds_r2r  # deferred: importing TFDS costs seconds
+        episodes[split] = tfds_r2r.load_episodes(root, split, index, voc, tfds_dir)
   store_path = resolve_features(root, features)
   feats, rows = None, None
   if store_path is not None:

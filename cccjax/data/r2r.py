@@ -72,7 +72,12 @@ def read_split(path: str) -> list[dict]:
 def load_episodes(path: str, index: GraphIndex, vocab: Vocab, max_len: int = MAX_INSTR_LEN,
                   max_path: int = 7) -> Episodes:
   """Reads `R2R_<split>.json`; every viewpoint must be an included viewpoint of its scan."""
-  items = read_split(path)
+  return episodes_from_items(read_split(path), path, index, vocab, max_len, max_path)
+
+
+def episodes_from_items(items: Sequence, path: str, index: GraphIndex, vocab: Vocab,
+                        max_len: int = MAX_INSTR_LEN, max_path: int = 7) -> Episodes:
+  """Validates R2R path records (errors name `path`, the record and the field) and encodes them."""
   rows = []
   num_truncated = 0
   has_goal = None
