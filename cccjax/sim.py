@@ -127,10 +127,13 @@ def view_features(world: World, scan, node):
 # Panoramic action space.
 
 
-def observe(world: World, state: SimState) -> PanoObs:
+def observe(world: World, state: SimState, visual=None) -> PanoObs:
+  """Panorama and candidates; `visual` (B, 36, F), when given, replaces the stored features of
+  the current viewpoints (a counterfactual scene)."""
   g = world.graphs
   s, n = state.scan, state.node
-  visual = view_features(world, s, n)  # (B, 36, F)
+  if visual is None:
+    visual = view_features(world, s, n)  # (B, 36, F)
   pano = jnp.concatenate([visual, jnp.asarray(_PANO_ANGLES)[state.view]], axis=-1)
   nview = g.nbr_view[s, n]  # (B, K)
   mask = g.nbr_mask[s, n]
@@ -202,8 +205,9 @@ def _forward_slot(world: World, state: SimState):
   return jnp.argmin(ang, axis=-1).astype(jnp.int32), visible.any(axis=-1), visible
 
 
-def observe_low(world: World, state: SimState) -> LowObs:
-  visual = view_features(world, state.scan, state.node)
+def observe_low(world: World, state: SimState, visual=None) -> LowObs:
+  if visual is None:
+    visual = view_features(world, state.scan, state.node)
   front_vis = jnp.take_along_axis(visual, state.view[..., None, None], axis=-2)[..., 0, :]
   front = jnp.concatenate(
       [front_vis, angle_feature(jnp.zeros_like(state.view, jnp.float32),
