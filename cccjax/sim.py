@@ -86,15 +86,12 @@ def view_elevation(view):
   return (view // NUM_HEADINGS - LEVEL_ROW).astype(jnp.float32) * VIEW_STEP
 
 
-def _pano_angle_table() -> np.ndarray:
-  """(36 base views, 36 views, 128): angle of each view relative to the camera's heading."""
-  ix = np.arange(NUM_VIEWS)
-  rel_h = ((ix[None, :] % NUM_HEADINGS) - (ix[:, None] % NUM_HEADINGS)) * VIEW_STEP
-  e = np.broadcast_to((ix[None, :] // NUM_HEADINGS - LEVEL_ROW) * VIEW_STEP, rel_h.shape)
-  return np.asarray(angle_feature(rel_h, e))
-
-
-_PANO_ANGLES = _pano_angle_table()
+def pano_angles(view):
+  """(..., 36, 128) angle features of the 36 views relative to the camera at `view` (computed, not a
+  table: a constant table would be embedded in every compiled program)."""
+  ix = jnp.arange(NUM_VIEWS)
+  rel_h = view_heading(ix) - view_heading(view)[..., None]
+  return angle_feature(rel_h, jnp.broadcast_to(view_elevation(ix), rel_h.shape))
 
 
 def heading_to_view(heading, elevation_row=LEVEL_ROW):
@@ -134,7 +131,7 @@ def observe(world: World, state: SimState, visual=None) -> PanoObs:
   s, n = state.scan, state.node
   if visual is None:
     visual = view_features(world, s, n)  # (B, 36, F)
-  pano = jnp.concatenate([visual, jnp.asarray(_PANO_ANGLES)[state.view]], axis=-1)
+  pano = jnp.concatenate([visual, pano_angles(state.view)], axis=-1)
   nview = g.nbr_view[s, n]  # (B, K)
   mask = g.nbr_mask[s, n]
   cand_vis = jnp.take_along_axis(visual, nview[..., None], axis=-2)  # (B, K, F)

@@ -1,0 +1,100 @@
+"""Losses: follower IL and A2C, speaker NLL, the cycle terms (per episode, vmapped), the creator
+and the discriminator. Each returns a scalar (or per-episode values) and takes no parameters:
+where gradients go is decided by what the inputs depend on, and `stop_gradient` marks rewards.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from cccjax.rollout import Rollout
+
+_EPS = 1e-6
+
+
+def il_loss(ro: Rollout) -> jax.Array:
+  """Teacher-forced CE of the teacher's actions, summed over steps, averaged over episodes
+  (EnvDrop: CrossEntropy summed, divided by the batch size)."""
+  return -jnp.sum(ro.logp * ro.mask) / ro.logp.shape[1]
+
+
+def a2c_loss(ro: Rollout, gamma: float = 0.9, critic_weight: float = 0.5,
+             entropy_weight: float = 0.01) -> tuple[jax.Array, dict]:
+  """A2C on a sampled rollout (REFERENCE B1), normalised by the number of valid steps."""
+  mask = ro.mask.astype(jnp.float32)
+  bootstrap = jnp.where(ro.final.stopped, 0.0, jax.lax.stop_gradient(ro.last_value))
+
+  def back(ret, x):
+    r, m = x
+    ret = jnp.where(m > 0, gamma * ret + r, ret)
+    return ret, ret
+
+  _, returns = jax.lax.scan(back, bootstrap, (ro.reward, mask), reverse=True)
+  adv = jax.lax.stop_gradient(returns - ro.value)
+  n = jnp.maximum(mask.sum(), 1.0)
+  policy = -jnp.sum(ro.logp * adv * mask) / n
+  critic = critic_weight * jnp.sum(((returns - ro.value) ** 2) * mask) / n
+  entropy = -entropy_weight * jnp.sum(ro.entropy * mask) / n
+  return policy + critic + entropy, dict(rl_policy=policy, rl_critic=critic,
+                                         rl_entropy=-entropy / max(entropy_weight, _EPS))
+
+
+def speaker_nll(logp, mask) -> jax.Array:
+  """Per-word NLL averaged over all target words of the batch (EnvDrop speaker, EOS included)."""
+  return -jnp.sum(logp * mask) / jnp.maximum(mask.sum(), 1)
+
+
+def mean_logp(logp, mask):
+  """Per-episode log-likelihood normalised by length (per word / per step). Choice (paper
+  silent, REFERENCE B5): normalised log-probs, so long routes and instructions are not penalised."""
+  return jnp.sum(logp * mask, axis=-1) / jnp.maximum(mask.sum(axis=-1), 1)
+
+
+class CycleTerm(NamedTuple):
+  scorer: jax.Array  # () loss of the agent that scores the original from the sample: -log P
+  sampler: jax.Array  # () score-function loss of the agent that drew the sample
+  score: jax.Array  # () the reward log P(original | sample), without gradient
+
+
+def cycle_term(score_logp, score_mask, sample_logp, sample_mask, baseline) -> CycleTerm:
+  """One episode's cycle-consistency term (supp. §1). For Δ^A_E: the speaker drew X̂ for A
+  (sample), the follower scores log P(A|X̂) (score); for Δ^X_E the roles swap.
+  Scorer gradient: -∂ log P(orig | sample). Sampler gradient: -(log P(orig|sample) - b) ∂ log P(sample).
+  """
+  score = mean_logp(score_logp, score_mask)
+  reward = jax.lax.stop_gradient(score) - baseline
+  return CycleTerm(scorer=-score, sampler=-reward * mean_logp(sample_logp, sample_mask),
+                   score=jax.lax.stop_gradient(score))
+
+
+# Over the batch: one implementation per episode, vmapped; callers vmap again over environments.
+batched_cycle_term = jax.vmap(cycle_term, in_axes=(0, 0, 0, 0, None))
+
+
+def update_baseline(baseline, count, scores, momentum: float = 0.9):
+  """Running mean of previous scores. Choice (paper: 'mean of previous log P'): an exponential
+  moving average, initialised with the first batch mean."""
+  mean = jnp.mean(scores)
+  new = jnp.where(count == 0, mean, momentum * baseline + (1 - momentum) * mean)
+  return jax.lax.stop_gradient(new), count + 1
+
+
+def creator_l2(lam, lam_mask):
+  """L_ℓ2 = ||λ||₂ over the route's views, per episode, normalised by the number of views
+  (choice: root-mean-square, so the weight does not scale with route length)."""
+  sq = jnp.sum(lam ** 2 * lam_mask[..., None], axis=(-1, -2))
+  n = jnp.maximum(lam_mask.sum(-1) * lam.shape[-1], 1)
+  return jnp.sqrt(sq / n + _EPS)
+
+
+def creator_adv(d_cf):
+  """L_adv = log(1 - d(V̄, X, A)): minimising it makes V̄ look compatible with (X, A)."""
+  return jnp.log(1.0 - d_cf + _EPS)
+
+
+def discriminator_loss(d_cf, d_real):
+  """The discriminator minimises d(V̄, X, A) - d(V, X, A) (paper §3.2)."""
+  return jnp.mean(d_cf - d_real)

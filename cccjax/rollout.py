@@ -1,0 +1,208 @@
+"""Jitted rollouts: routes along paths (speaker/creator input) and follower rollouts.
+
+Follower rollouts are fixed-horizon `lax.scan`s with a done mask, in three modes: `teacher`
+(teacher forcing: the teacher's action is taken and scored, for IL and for scoring log P(A|X)),
+`sample` and `greedy`. Outputs are time-major. A `Scene` overrides the visual features of some
+viewpoints: that is how a counterfactual environment is presented to every rollout, so factual
+and counterfactual environments run through the same code (an empty scene is the factual one).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from cccjax import sim
+from cccjax.constants import LOW_STOP, NUM_VIEWS
+from cccjax.models.follower import LOW_START, Follower, LowObs
+
+MODES = ("teacher", "sample", "greedy")
+
+
+class Scene(NamedTuple):
+  """Visual overrides for the viewpoints of a path: a counterfactual environment."""
+  nodes: jax.Array  # (B, P) int32 viewpoints whose features are replaced
+  visual: jax.Array  # (B, P, 36, F) float32 their replacement features
+  valid: jax.Array  # (B, P) bool
+
+
+def empty_scene(batch: int, length: int, feat_dim: int) -> Scene:
+  return Scene(nodes=jnp.zeros((batch, length), jnp.int32),
+               visual=jnp.zeros((batch, length, NUM_VIEWS, feat_dim), jnp.float32),
+               valid=jnp.zeros((batch, length), bool))
+
+
+def scene_visual(world: sim.World, state: sim.SimState, scene: Scene | None):
+  """(B, 36, F) features the agent sees at its current viewpoint in `scene`."""
+  base = sim.view_features(world, state.scan, state.node)
+  if scene is None:
+    return base
+  match = scene.valid & (scene.nodes == state.node[:, None])
+  idx = jnp.argmax(match, axis=-1)
+  over = jnp.take_along_axis(scene.visual, idx[:, None, None, None], axis=1)[:, 0]
+  return jnp.where(match.any(-1)[:, None, None], over, base)
+
+
+class Route(NamedTuple):
+  """Panoramic observations along a node path, batch-major (what the speaker reads)."""
+  pano: jax.Array  # (B, T, 36, D)
+  act: jax.Array  # (B, T, D) feature of the move taken at each step; zeros at STOP
+  act_view: jax.Array  # (B, T) int32 view the move is seen in
+  action: jax.Array  # (B, T) int32 candidate slot taken; K at the STOP step
+  nodes: jax.Array  # (B, T) int32
+  mask: jax.Array  # (B, T) bool steps on the route (moves + the final STOP)
+
+
+def route_from_nodes(world: sim.World, scan, nodes, length, heading,
+                     scene: Scene | None = None) -> Route:
+  """Walks `nodes` (B, T) (consecutive entries must be graph neighbours) for `length` (B,) steps,
+  starting with the camera at `heading`, recording the panorama and the move at each step."""
+  g = world.graphs
+  scan, nodes, length = (jnp.asarray(x, jnp.int32) for x in (scan, nodes, length))
+  K, T = g.num_slots, nodes.shape[1]
+  last = jnp.take_along_axis(nodes, (length - 1)[:, None], 1)[:, 0]
+  state = sim.reset(world, scan, nodes[:, 0], heading, last)
+
+  def body(st, t):
+    cur = nodes[:, t]
+    nxt = nodes[:, jnp.minimum(t + 1, T - 1)]
+    st = st.replace(node=cur)
+    obs = sim.observe(world, st, scene_visual(world, st, scene))
+    hit = (g.nbr[scan, cur] == nxt[:, None]) & g.nbr_mask[scan, cur]
+    slot = jnp.where((t < length - 1) & hit.any(-1), jnp.argmax(hit, -1), K).astype(jnp.int32)
+    act = jnp.take_along_axis(obs.cand, slot[:, None, None], 1)[:, 0]
+    act_view = jnp.take_along_axis(obs.cand_view, slot[:, None], 1)[:, 0]
+    return sim.step(world, st, slot), (obs.pano, act, act_view, slot, cur, t < length)
+
+  _, out = jax.lax.scan(body, state, jnp.arange(T))
+  out = jax.tree.map(lambda x: jnp.moveaxis(x, 0, 1), out)
+  return Route(*out)
+
+
+def route_of_batch(world: sim.World, batch: dict, scene: Scene | None = None) -> Route:
+  """The route of each episode's ground-truth path."""
+  return route_from_nodes(world, batch["scan"], batch["path"], batch["path_len"],
+                          batch["heading"], scene)
+
+
+def compact_path(nodes, valid):
+  """Drops repeated consecutive viewpoints (turns in place): (B, T) nodes and (B,) lengths."""
+  T = nodes.shape[1]
+  prev = jnp.concatenate([nodes[:, :1] - 1, nodes[:, :-1]], axis=1)
+  keep = valid & (nodes != prev)
+  pos = jnp.where(keep, jnp.cumsum(keep, axis=1) - 1, T)  # T: dropped by the scatter
+  out = jnp.zeros_like(nodes).at[jnp.arange(nodes.shape[0])[:, None], pos].set(
+      nodes, mode="drop")
+  length = keep.sum(axis=1).astype(jnp.int32)
+  last = jnp.take_along_axis(out, (length - 1)[:, None], 1)
+  return jnp.where(jnp.arange(T)[None] < length[:, None], out, last), length
+
+
+class Rollout(NamedTuple):
+  """A follower rollout, time-major."""
+  action: jax.Array  # (T, B) int32 action taken
+  logp: jax.Array  # (T, B) log-probability of the action taken
+  entropy: jax.Array  # (T, B) policy entropy
+  value: jax.Array  # (T, B) critic value
+  reward: jax.Array  # (T, B) REFERENCE B1 reward (panoramic; zeros for low-level)
+  mask: jax.Array  # (T, B) bool the episode was still running at this step
+  nodes: jax.Array  # (T + 1, B) int32 viewpoint after each step (entry 0: start)
+  views: jax.Array  # (T + 1, B) int32 camera view after each step
+  valid: jax.Array  # (T + 1, B) bool entry belongs to the trajectory (R2R evaluator rules)
+  last_value: jax.Array  # (B,) value at the horizon (bootstrap for unfinished episodes)
+  final: sim.SimState
+
+
+def _entropy(logp):
+  p = jnp.exp(logp)
+  return -jnp.sum(jnp.where(p > 0, p * logp, 0.0), axis=-1)
+
+
+def follow(follower: Follower, params, world: sim.World, batch: dict, tokens, tok_mask, key,
+           mode: str, horizon: int, scene: Scene | None = None, env_mask=None,
+           train: bool = True) -> Rollout:
+  """Runs the follower on instructions `tokens` from each episode's start for `horizon` steps."""
+  if mode not in MODES:
+    raise ValueError(f"unknown rollout mode {mode!r}; expected one of {MODES}")
+  low = follower.low_level
+  K = world.graphs.num_slots
+  stop = LOW_STOP if low else K
+  enc_key, key = jax.random.split(key)
+  ctx, ctx_mask, fstate = follower.encode(params, tokens, tok_mask, enc_key, train)
+  st0 = sim.reset(world, batch["scan"], batch["start"], batch["heading"], batch["goal"])
+  B = st0.node.shape[0]
+
+  def body(carry, t):
+    st, fs, prev = carry
+    k = jax.random.fold_in(key, t)
+    visual = scene_visual(world, st, scene)
+    if low:
+      o = sim.observe_low(world, st, visual)
+      obs, mask, teacher = LowObs(o.front, prev), o.action_mask, sim.teacher_action_low(world, st)
+    else:
+      obs = sim.observe(world, st, visual)
+      mask, teacher = obs.cand_mask, sim.teacher_action(world, st)
+    fs, logits, value = follower.step(params, fs, obs, ctx, ctx_mask,
+                                      jax.random.fold_in(k, 0), train, env_mask)
+    logp_all = jax.nn.log_softmax(jnp.where(mask, logits, -jnp.inf), axis=-1)
+    if mode == "teacher":
+      action = teacher
+    elif mode == "sample":
+      action = jax.random.categorical(jax.random.fold_in(k, 1), logp_all, axis=-1)
+    else:
+      action = jnp.argmax(logp_all, axis=-1)
+    action = action.astype(jnp.int32)
+    running = ~st.stopped
+    if low:
+      new = sim.step_low(world, st, action)
+      reward = jnp.zeros((B,), jnp.float32)
+    else:
+      fs = follower.record_action(fs, obs.cand, action)
+      new = sim.step(world, st, action)
+      reward = sim.reward(world, st, new, action)
+    logp = jnp.take_along_axis(logp_all, action[:, None], 1)[:, 0]
+    out = (action, jnp.where(running, logp, 0.0), jnp.where(running, _entropy(logp_all), 0.0),
+           value, reward, running, new.node, new.view, running & (action != stop))
+    return (new, fs, action), out
+
+  prev0 = jnp.full((B,), LOW_START, jnp.int32)
+  (final, fs, prev), out = jax.lax.scan(body, (st0, fstate, prev0), jnp.arange(horizon))
+  action, logp, ent, value, reward, mask, nodes, views, valid = out
+  # Bootstrap value for episodes still running at the horizon: one more critic evaluation.
+  visual = scene_visual(world, final, scene)
+  obs = (LowObs(sim.observe_low(world, final, visual).front, prev) if low
+         else sim.observe(world, final, visual))
+  _, _, last_value = follower.step(params, fs, obs, ctx, ctx_mask,
+                                   jax.random.fold_in(key, horizon), train, env_mask)
+  cat = lambda first, rest: jnp.concatenate([first[None], rest], axis=0)
+  return Rollout(action=action, logp=logp, entropy=ent, value=value, reward=reward, mask=mask,
+                 nodes=cat(st0.node, nodes), views=cat(st0.view, views),
+                 valid=cat(jnp.ones((B,), bool), valid), last_value=last_value, final=final)
+
+
+def rollout_route(world: sim.World, batch: dict, ro: Rollout, max_len: int,
+                  scene: Scene | None = None) -> Route:
+  """The route a follower took, for the speaker (duplicates from turns removed, cut at max_len)."""
+  nodes, length = compact_path(ro.nodes.T, ro.valid.T)
+  return route_from_nodes(world, batch["scan"], nodes[:, :max_len],
+                          jnp.minimum(length, max_len), batch["heading"], scene)
+
+
+def pad_route(route: Route, length: int) -> Route:
+  """Pads a route to `length` steps (masked), so routes of different lengths batch together."""
+  extra = length - route.mask.shape[1]
+  if extra <= 0:
+    return route
+  pad = lambda x: jnp.pad(x, [(0, 0), (0, extra)] + [(0, 0)] * (x.ndim - 2))
+  return jax.tree.map(pad, route)
+
+
+def batch_slice(ro: Rollout, start: int, stop: int) -> Rollout:
+  """Episodes start:stop of a (time-major) rollout."""
+  tm = lambda x: x[:, start:stop]
+  bm = lambda x: x[start:stop]
+  fields = {f: (bm if f == "last_value" else tm)(getattr(ro, f))
+            for f in Rollout._fields if f != "final"}
+  return Rollout(final=jax.tree.map(bm, ro.final), **fields)

@@ -1,0 +1,303 @@
+"""TrainState and the single train_step that updates follower, speaker, creator and discriminator.
+
+`make_train_step(cfg, agents, method)` builds one jitted function; the `Method` decides at trace
+time which terms exist. The cycle and task terms are written once per environment and vmapped
+over the factual and the counterfactual environment (the cycle terms themselves are per-episode
+functions vmapped over the batch, `losses.batched_cycle_term`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from cccjax import losses, rollout, sim
+from cccjax.config import BASE, Config, Method
+from cccjax.constants import PAD
+from cccjax.models import (Creator, Discriminator, Follower, Speaker, make_creator,
+                           make_discriminator, make_follower, make_speaker, model_config)
+
+AGENTS = ("follower", "speaker", "creator", "discriminator")
+
+
+@dataclasses.dataclass(frozen=True)
+class Agents:
+  follower: Follower
+  speaker: Speaker
+  creator: Creator
+  discriminator: Discriminator
+
+
+def make_agents(cfg: Config, vocab_size: int, feat_dim: int) -> Agents:
+  mc = model_config(cfg.scale, vocab_size)
+  kind = "envdrop" if cfg.follower == "rcm" else cfg.follower  # RCM: the EnvDrop architecture
+  return Agents(follower=make_follower(kind, mc, feat_dim), speaker=make_speaker(mc, feat_dim),
+                creator=make_creator(mc, feat_dim, cfg.method.use_reference),
+                discriminator=make_discriminator(mc, feat_dim))
+
+
+@struct.dataclass
+class TrainState:
+  step: jax.Array  # () int32 updates done
+  params: dict  # {follower, speaker, creator, discriminator}
+  opt_state: Any
+  baselines: dict  # running means of the cycle rewards: f (2,), s (2,), u (); counts n*
+  key: jax.Array  # typed base key; step keys are fold_in(key, step)
+
+
+def make_optimizer(cfg: Config) -> optax.GradientTransformation:
+  """Per-agent optimizers through one transform (REFERENCE B1/B2: RMSprop for the follower, Adam
+  for the speaker; gradient norm clip 40). Choice (paper silent): Adam for creator and d."""
+  lr = cfg.learning_rate
+  clip = lambda t: optax.chain(optax.clip_by_global_norm(cfg.clip_norm), t)
+  transforms = dict(
+      follower=clip(optax.rmsprop(lr, decay=0.99, eps=1e-8, eps_in_sqrt=False)),
+      speaker=clip(optax.adam(lr)), creator=clip(optax.adam(lr)),
+      discriminator=clip(optax.adam(lr)))
+  return optax.multi_transform(transforms, {a: a for a in AGENTS})
+
+
+def init_state(cfg: Config, agents: Agents, key: jax.Array | None = None) -> TrainState:
+  """Initial parameters, optimizer state and baselines, from `cfg.seed` (jitted: eager init of
+  the LSTMs is slow on CPU)."""
+  key = jax.random.key(cfg.seed, impl=cfg.prng_impl) if key is None else key
+  return jax.jit(_init_state, static_argnums=(0, 1))(cfg, agents, key)
+
+
+def _init_state(cfg: Config, agents: Agents, key: jax.Array) -> TrainState:
+  init_key, base_key = jax.random.split(key)
+  params = {a: getattr(agents, a).init(jax.random.fold_in(init_key, i))
+            for i, a in enumerate(AGENTS)}
+  zeros = lambda *s: jnp.zeros(s, jnp.float32)
+  baselines = dict(f=zeros(2), s=zeros(2), u=zeros(), nf=zeros(2), ns=zeros(2), nu=zeros())
+  return TrainState(step=jnp.zeros((), jnp.int32), params=params,
+                    opt_state=make_optimizer(cfg).init(params), baselines=baselines,
+                    key=base_key)
+
+
+def _stack(trees):
+  return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
+
+
+def _cat(trees):
+  return trees[0] if len(trees) == 1 else jax.tree.map(lambda *xs: jnp.concatenate(xs), *trees)
+
+
+def _pad_tokens(x, length: int):
+  return jnp.pad(x, [(0, 0), (0, length - x.shape[1])])
+
+
+def _env_mask(key, batch: int, feat_dim: int, p: float):
+  """Environmental dropout (REFERENCE A2): one mask over the F visual dims, shared by every sample,
+  view and step of the rollout (and by the speaker that labels it)."""
+  keep = jax.random.bernoulli(key, 1.0 - p, (feat_dim,)).astype(jnp.float32) / (1.0 - p)
+  return jnp.broadcast_to(keep, (batch, feat_dim))
+
+
+def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
+  """loss(params, world, baselines, labeled, unlabeled, key) -> (scalar, aux)."""
+  fol, spk, cre, dis = agents.follower, agents.speaker, agents.creator, agents.discriminator
+  s = cfg.s
+  teacher_horizon = s.low_teacher_horizon if fol.low_level else None
+  w = cfg.w_cycle
+
+  def env_terms(params, world, lab, scene, key, bl_f, bl_s):
+    """Task and cycle terms of one environment (factual, or counterfactual through `scene`).
+
+    Calls that share a model are batched together (speaker encodes and teacher forcing of the
+    ground-truth and the follower's routes; follower teacher forcing on X and on X̂): fewer,
+    larger programs compile faster and run faster.
+    """
+    X, Xm = lab["tokens"], lab["tokens"] != PAD
+    B = X.shape[0]
+    k = lambda i: jax.random.fold_in(key, i)
+    out = {}
+    route = rollout.route_of_batch(world, lab, scene)
+    th = teacher_horizon or route.mask.shape[1]
+    routes = [route]
+    if cfg.rl or method.cycle_x:
+      ro_s = rollout.follow(fol, params["follower"], world, lab, X, Xm, k(3), "sample", s.horizon,
+                            scene)
+      if cfg.rl:
+        out["rl"], rl_metrics = losses.a2c_loss(ro_s)
+        out.update(rl_metrics)
+      if method.cycle_x:
+        routes.append(rollout.rollout_route(world, lab, ro_s, s.route_len, scene))
+    T = max(r.mask.shape[1] for r in routes)
+    r = _cat([rollout.pad_route(r, T) for r in routes])
+    mem_all, mm_all = spk.encode(params["speaker"], r.pano, r.act, r.mask, k(1), True)
+    mem, mem_mask = mem_all[:B], mm_all[:B]
+    if not method.bt or method.cycle_x:  # BT's speaker is frozen: no NLL on the labeled data
+      n = len(routes)
+      lp, lm = spk.teacher_force(params["speaker"], mem_all, mm_all, _cat([X] * n),
+                                 _cat([Xm] * n), k(2), True)
+      if not method.bt:
+        out["nll"] = losses.speaker_nll(lp[:B], lm[:B])
+      if method.cycle_x:
+        t = losses.batched_cycle_term(lp[B:], lm[B:], ro_s.logp.T, ro_s.mask.T, bl_s)
+        out.update(cyc_x_speaker=t.scorer.mean(), cyc_x_follower=t.sampler.mean(),
+                   score_x=t.score)
+    texts = [(X, Xm)]
+    if method.cycle_a:
+      dec = spk.sample(params["speaker"], mem, mem_mask, k(6), s.max_decode, train=True)
+      texts.append((jax.lax.stop_gradient(dec.tokens), dec.tok_mask))
+    L = max(x.shape[1] for x, _ in texts)
+    toks = _cat([_pad_tokens(x, L) for x, _ in texts])
+    tmask = _cat([_pad_tokens(m, L) for _, m in texts])
+    n = len(texts)
+    ro_t = rollout.follow(fol, params["follower"], world, _cat([lab] * n), toks, tmask, k(0),
+                          "teacher", th, _cat([scene] * n))
+    out["il"] = losses.il_loss(rollout.batch_slice(ro_t, 0, B))
+    if method.cycle_a:
+      ro_a = rollout.batch_slice(ro_t, B, 2 * B)
+      t = losses.batched_cycle_term(ro_a.logp.T, ro_a.mask.T, dec.logp, dec.mask, bl_f)
+      out.update(cyc_a_follower=t.scorer.mean(), cyc_a_speaker=t.sampler.mean(), score_a=t.score)
+    return out
+
+  def loss(params, world, baselines, lab, unl, key):
+    k = lambda i: jax.random.fold_in(key, i)
+    X, Xm = lab["tokens"], lab["tokens"] != PAD
+    B, F = X.shape[0], world.feature_dim
+    aux, total = {}, 0.0
+    # Environments: the factual one (empty scene) and, with a creator, the counterfactual one.
+    route = rollout.route_of_batch(world, lab)
+    P = route.mask.shape[1]
+    scenes = [rollout.empty_scene(B, P, F)]
+    if method.counterfactual:
+      ref = route.pano[jax.random.permutation(k(10), B)] if method.use_reference else None
+      cf_pano, lam = cre.create(params["creator"], route.pano, route.act, route.mask, ref, X, Xm,
+                                k(11), True)
+      scenes.append(rollout.Scene(route.nodes, cf_pano[..., :F], route.mask))
+      lam_mean = jnp.sum(lam.mean(-1) * route.mask) / jnp.maximum(route.mask.sum(), 1)
+      aux["lambda"] = lam_mean
+      creator_loss = 0.0
+      if method.creator_l2:
+        aux["creator_l2"] = losses.creator_l2(lam, route.mask).mean()
+        creator_loss += cfg.w_l2 * aux["creator_l2"]
+      if method.creator_adv:
+        cf_act = cre.rebuild_action(cf_pano, route.act, route.act_view)
+        d = lambda p, v, a: dis(p, v, a, route.mask, X, Xm, k(12), True)
+        sg = jax.lax.stop_gradient
+        d_real = d(params["discriminator"], route.pano, route.act)
+        d_cf = d(params["discriminator"], sg(cf_pano), sg(cf_act))  # d's loss: not the creator's
+        d_fool = d(sg(params["discriminator"]), cf_pano, cf_act)  # creator's loss: not d's
+        aux.update(d_real=d_real.mean(), d_cf=d_cf.mean())
+        aux["disc"] = losses.discriminator_loss(d_cf, d_real)
+        aux["creator_adv"] = losses.creator_adv(d_fool).mean()
+        creator_loss += cfg.w_adv * aux["creator_adv"]
+        total += cfg.w_disc * aux["disc"]
+      total += creator_loss
+    E = len(scenes)
+    env_keys = jax.random.split(k(1), E)
+    per_env = jax.vmap(env_terms, in_axes=(None, None, None, 0, 0, 0, 0))(
+        params, world, lab, _stack(scenes), env_keys, baselines["f"][:E], baselines["s"][:E])
+    env_weight = jnp.array([1.0, cfg.w_cf_task][:E])
+    cyc_weight = jnp.array([1.0, cfg.w_cf_task * float(method.cf_cycle)][:E]) * w
+    task = (cfg.il_weight * per_env["il"] + per_env.get("nll", 0.0) + per_env.get("rl", 0.0))
+    total += jnp.sum(env_weight * task)
+    for name in ("cyc_x_speaker", "cyc_x_follower", "cyc_a_follower", "cyc_a_speaker"):
+      if name in per_env:
+        total += jnp.sum(cyc_weight * per_env[name])
+    for name, v in per_env.items():
+      if name.startswith("score_"):
+        aux[name] = v  # (E, B): baseline updates
+      else:
+        aux[name] = v[0]
+        if E > 1:
+          aux[f"cf_{name}"] = v[1]
+
+    if method.cycle_u or method.bt:
+      Xu_route = rollout.route_of_batch(world, unl)
+      Bu = unl["tokens"].shape[0]
+      if method.bt:
+        # A frozen speaker labels sampled paths under env dropout; the follower sees the same mask.
+        emask = _env_mask(k(20), Bu, F, cfg.env_dropout)
+        sp = jax.lax.stop_gradient(params["speaker"])
+        mu, mmu = spk.encode(sp, Xu_route.pano, Xu_route.act, Xu_route.mask, None, False, emask)
+        dec = spk.greedy(sp, mu, mmu, s.max_decode)
+        xa = jax.lax.stop_gradient(dec.tokens)
+        th = teacher_horizon or P
+        ro = rollout.follow(fol, params["follower"], world, unl, xa, dec.tok_mask, k(21),
+                            "teacher", th, env_mask=emask)
+        aux["il_aug"] = losses.il_loss(ro)
+        total += cfg.il_weight_aug * aux["il_aug"]
+        if cfg.rl:
+          ro_s = rollout.follow(fol, params["follower"], world, unl, xa, dec.tok_mask, k(22),
+                                "sample", s.horizon, env_mask=emask)
+          aux["rl_aug"], _ = losses.a2c_loss(ro_s)
+          total += aux["rl_aug"]
+      if method.cycle_u:
+        mu, mmu = spk.encode(params["speaker"], Xu_route.pano, Xu_route.act, Xu_route.mask,
+                             k(23), True)
+        dec = spk.sample(params["speaker"], mu, mmu, k(24), s.max_decode, train=True)
+        ro = rollout.follow(fol, params["follower"], world, unl, jax.lax.stop_gradient(dec.tokens),
+                            dec.tok_mask, k(25), "teacher", teacher_horizon or P)
+        t = losses.batched_cycle_term(ro.logp.T, ro.mask.T, dec.logp, dec.mask,
+                                      baselines["u"])
+        aux.update(cyc_u_follower=t.scorer.mean(), cyc_u_speaker=t.sampler.mean(),
+                   score_u=t.score)
+        total += w * (aux["cyc_u_follower"] + aux["cyc_u_speaker"])
+    aux["loss"] = total
+    return total, aux
+
+  return loss
+
+
+def _update_baselines(cfg: Config, bl: dict, aux: dict) -> dict:
+  bl = dict(bl)
+  m = cfg.baseline_momentum
+  for name, key in (("score_a", "f"), ("score_x", "s")):
+    if name in aux:
+      scores = aux.pop(name)  # (E, B)
+      for e in range(scores.shape[0]):
+        b, n = losses.update_baseline(bl[key][e], bl["n" + key][e], scores[e], m)
+        bl[key] = bl[key].at[e].set(b)
+        bl["n" + key] = bl["n" + key].at[e].set(n)
+  if "score_u" in aux:
+    bl["u"], bl["nu"] = losses.update_baseline(bl["u"], bl["nu"], aux.pop("score_u"), m)
+  return bl
+
+
+def make_train_step(cfg: Config, agents: Agents, method: Method | None = None) -> Callable:
+  """train_step(world, state, labeled, unlabeled) -> (state, metrics), jitted once.
+
+  The world is an argument, not a closure constant, so large feature tables are never baked
+  into the compiled program; the state is donated.
+  """
+  method = cfg.method if method is None else method
+  loss = make_loss(cfg, agents, method)
+  opt = make_optimizer(cfg)
+  frozen = ("speaker",) if method.bt else ()
+
+  def train_step(world: sim.World, state: TrainState, labeled: dict, unlabeled: dict):
+    key = jax.random.fold_in(state.key, state.step)
+    grads, aux = jax.grad(loss, has_aux=True)(state.params, world, state.baselines, labeled,
+                                              unlabeled, key)
+    updates, opt_state = opt.update(grads, state.opt_state, state.params)
+    for a in frozen:  # a frozen agent keeps its parameters exactly (no optimizer momentum)
+      updates[a] = jax.tree.map(jnp.zeros_like, updates[a])
+    params = optax.apply_updates(state.params, updates)
+    baselines = _update_baselines(cfg, state.baselines, aux)
+    aux.update({f"gnorm_{a}": optax.global_norm(grads[a]) for a in AGENTS})
+    new = state.replace(step=state.step + 1, params=params, opt_state=opt_state,
+                        baselines=baselines)
+    return new, aux
+
+  return jax.jit(train_step, donate_argnums=(1,))
+
+
+def make_phased_step(cfg: Config, agents: Agents) -> Callable:
+  """The run's step function: the base method for `cfg.pretrain_steps` (IL-pretrained agents),
+  then the preset's method. Each phase compiles once."""
+  steps = {m.name: make_train_step(cfg, agents, m) for m in {BASE, cfg.method}}
+
+  def step(world, state, labeled, unlabeled, step_index: int):
+    name = BASE.name if step_index < cfg.pretrain_steps else cfg.method.name
+    return steps[name](world, state, labeled, unlabeled)
+
+  return step
