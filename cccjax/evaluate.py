@@ -1,0 +1,131 @@
+"""Jitted evaluation: greedy follower rollouts and greedy speaker decoding over whole splits.
+
+Splits are cut into fixed-size batches (the last one padded and masked), so each evaluator
+compiles once and serves every split.
+"""
+
+from __future__ import annotations
+
+import collections
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from cccjax import baselines, metrics, rollout, sim, text_metrics
+from cccjax.constants import LEVEL_ROW, NUM_HEADINGS, PAD, VIEW_STEP
+from cccjax.data.r2r import Episodes
+from cccjax.data.vocab import Vocab
+
+
+def chunks(n: int, batch: int):
+  """(indices padded to `batch`, number of real ones) over range(n)."""
+  for start in range(0, n, batch):
+    idx = np.arange(start, min(start + batch, n))
+    real = len(idx)
+    yield np.concatenate([idx, np.zeros(batch - real, idx.dtype)]), real
+
+
+def view_angles(views):
+  views = np.asarray(views)
+  return (views % NUM_HEADINGS) * VIEW_STEP, (views // NUM_HEADINGS - LEVEL_ROW) * VIEW_STEP
+
+
+def make_follower_eval(follower, horizon: int) -> Callable:
+  """(params, world, batch) -> (per-episode metrics, nodes, views, valid), jitted."""
+
+  @jax.jit
+  def run(params, world: sim.World, batch: dict):
+    tokens = batch["tokens"]
+    ro = rollout.follow(follower, params, world, batch, tokens, tokens != PAD, jax.random.key(0),
+                        "greedy", horizon, train=False)
+    per = metrics.navigation_metrics(world.graphs.dist, batch["scan"], ro.nodes.T, ro.valid.T,
+                                     batch["start"], batch["goal"], batch["path"],
+                                     batch["path_len"])
+    return per, ro.nodes.T, ro.views.T, ro.valid.T
+
+  return run
+
+
+def _collect(run, episodes: Episodes, batch: int, *args):
+  per, nodes, views, valid = [], [], [], []
+  for idx, real in chunks(len(episodes), batch):
+    out = jax.device_get(run(*args, episodes.take(idx)))
+    per.append({k: v[:real] for k, v in out[0].items()})
+    nodes.append(out[1][:real])
+    views.append(out[2][:real])
+    valid.append(out[3][:real])
+  per = {k: np.concatenate([p[k] for p in per]) for k in per[0]}
+  return per, np.concatenate(nodes), np.concatenate(views), np.concatenate(valid)
+
+
+def evaluate_follower(run, params, world, episodes: Episodes, batch: int, index=None):
+  """Summary, per-episode metrics and (if `index` is given) R2R-format trajectories."""
+  per, nodes, views, valid = _collect(run, episodes, batch, params, world)
+  trajs = None
+  if index is not None:
+    h, e = view_angles(views)
+    trajs = metrics.trajectories_from_rollout(index, episodes.scan, nodes, valid, h, e)
+  return metrics.summarize(per), per, trajs
+
+
+def evaluate_baseline(world, episodes: Episodes, agent: str, seed: int) -> dict:
+  """A baseline agent (REFERENCE D2) over the whole split in one batch (they are cheap)."""
+  b = episodes.take(np.arange(len(episodes)))
+  w = jax.device_get(baselines.run_baseline_jit(world, b, agent, jax.random.key(seed)))
+  per = jax.jit(metrics.navigation_metrics)(world.graphs.dist, b["scan"], w.nodes, w.valid,
+                                            b["start"], b["goal"], b["path"], b["path_len"])
+  return metrics.summarize(jax.device_get(per))
+
+
+# ---------------------------------------------------------------------------------------------
+# Speaker
+
+
+def path_groups(episodes: Episodes) -> dict[str, list[int]]:
+  """path_id -> episode indices (one path, several instructions)."""
+  groups = collections.defaultdict(list)
+  for i, iid in enumerate(episodes.instr_ids):
+    groups[iid.rsplit("_", 1)[0]].append(i)
+  return dict(groups)
+
+
+def make_speaker_eval(speaker, max_len: int) -> Callable:
+  @jax.jit
+  def run(params, world: sim.World, batch: dict):
+    route = rollout.route_of_batch(world, batch)
+    mem, mask = speaker.encode(params, route.pano, route.act, route.mask)
+    return speaker.greedy(params, mem, mask, max_len).tokens
+  return run
+
+
+def evaluate_speaker(run, params, world, episodes: Episodes, vocab: Vocab, batch: int,
+                     texts: dict[str, list[str]]):
+  """Greedy instructions for each path of the split, scored against its human instructions.
+
+  texts: path_id -> human instructions (raw strings, from the split file).
+  """
+  groups = path_groups(episodes)
+  pids = sorted(groups)
+  order = np.array([groups[p][0] for p in pids])
+  hyps = {}
+  for idx, real in chunks(len(order), batch):
+    toks = jax.device_get(run(params, world, episodes.take(order[idx])))
+    for j in range(real):
+      hyps[pids[idx[j]]] = vocab.decode(toks[j])
+  scores = text_metrics.caption_metrics({p: texts[p] for p in pids}, hyps)
+  return scores, hyps
+
+
+def split_texts(path: str) -> dict[str, list[str]]:
+  """path_id -> the human instructions of a split file."""
+  from cccjax.data.r2r import read_split
+  return {str(item["path_id"]): list(item["instructions"]) for item in read_split(path)}
+
+
+def most_frequent_instruction(texts: dict[str, list[str]]) -> str:
+  """The trivial speaker: the most frequent training instruction (after tokenisation)."""
+  from cccjax.data.vocab import split_sentence
+  counts = collections.Counter(" ".join(split_sentence(t)) for ts in texts.values() for t in ts)
+  return counts.most_common(1)[0][0]

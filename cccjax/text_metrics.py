@@ -1,0 +1,63 @@
+"""Speaker metrics through pycocoevalcap: BLEU-1..4, CIDEr, METEOR, ROUGE-L (SPICE when possible).
+
+Sentences are tokenised with the reference tokenizer and space-joined (as the CCC group's later
+code does), without the PTB tokenizer. METEOR needs a Java runtime; SPICE needs Stanford CoreNLP
+model files that are downloaded on first use, so it is reported as unavailable when they are
+missing, never estimated.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+import shutil
+import warnings
+from typing import Mapping, Sequence
+
+from cccjax.data.vocab import split_sentence
+
+KEYS = ("bleu1", "bleu2", "bleu3", "bleu4", "cider", "meteor", "rouge_l", "spice")
+
+
+def _prep(text: str) -> str:
+  return " ".join(split_sentence(text)) or "<empty>"
+
+
+def spice_available() -> bool:
+  import pycocoevalcap.spice as spice_pkg
+  lib = os.path.join(os.path.dirname(spice_pkg.__file__), "lib")
+  return shutil.which("java") is not None and os.path.exists(
+      os.path.join(lib, "stanford-corenlp-3.6.0.jar"))
+
+
+def caption_metrics(references: Mapping[str, Sequence[str]],
+                    hypotheses: Mapping[str, str]) -> dict[str, float | None]:
+  """Corpus-level scores; references: id -> human instructions, hypotheses: id -> generated."""
+  from pycocoevalcap.bleu.bleu import Bleu
+  from pycocoevalcap.cider.cider import Cider
+  from pycocoevalcap.rouge.rouge import Rouge
+  ids = sorted(hypotheses)
+  missing = [i for i in ids if i not in references]
+  if missing:
+    raise KeyError(f"hypotheses without references: {missing[:5]}")
+  gts = {i: [_prep(r)[:500] for r in references[i]] for i in ids}  # 500 chars as the CCC group
+  res = {i: [_prep(hypotheses[i])] for i in ids}
+  out: dict[str, float | None] = {}
+  with contextlib.redirect_stdout(io.StringIO()):  # the scorers print their internals
+    bleu, _ = Bleu(4).compute_score(gts, res)
+    out.update({f"bleu{n + 1}": float(b) for n, b in enumerate(bleu)})
+    out["cider"] = float(Cider().compute_score(gts, res)[0])
+    out["rouge_l"] = float(Rouge().compute_score(gts, res)[0])
+    if shutil.which("java"):
+      from pycocoevalcap.meteor.meteor import Meteor
+      out["meteor"] = float(Meteor().compute_score(gts, res)[0])
+    else:
+      warnings.warn("METEOR skipped: no Java runtime found (install a JRE, e.g. default-jre-headless)")
+      out["meteor"] = None
+  if spice_available():
+    from pycocoevalcap.spice.spice import Spice
+    out["spice"] = float(Spice().compute_score(gts, res)[0])
+  else:
+    out["spice"] = None  # its CoreNLP models are a download on first use, not available here
+  return out

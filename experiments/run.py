@@ -1,0 +1,352 @@
+"""Train a preset: `python -m experiments.run --preset sf_ccc` (synthetic world, cpu scale).
+
+The run directory holds config.json, metrics.jsonl, orbax checkpoints (latest, best val_unseen
+SR), plots and the final results table. Started again on the same directory, a run resumes from
+its latest checkpoint and ends exactly as an uninterrupted run would.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+
+DEFAULT_CACHE = os.path.join(os.path.expanduser("~"), ".cache", "cccjax")
+RESULT_KEYS = ("sr", "spl", "ne", "osr", "tl", "ndtw")
+TEXT_KEYS = ("bleu1", "bleu4", "cider", "meteor", "rouge_l", "spice")
+FORMAT_VERSION = 1
+
+
+class UsageError(Exception):
+  """Bad input from the command line: one clear line, exit code 2, nothing overwritten."""
+
+
+def parse_args(argv):
+  from cccjax.config import SCALES
+  p = argparse.ArgumentParser(prog="python -m experiments.run", description=__doc__)
+  p.add_argument("--preset", default="sf_ccc")
+  p.add_argument("--list", action="store_true", help="print every preset with its paper row")
+  p.add_argument("--data", choices=("synthetic", "r2r"), default="synthetic")
+  p.add_argument("--data_dir", help="R2R-layout directory (default: the synthetic world's cache)")
+  p.add_argument("--features", default="auto",
+                 help="feature store path, 'none' (angle features only) or 'auto'")
+  p.add_argument("--scale", choices=SCALES, default="cpu")
+  p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--world_seed", type=int, default=0, help="seed of the synthetic world")
+  p.add_argument("--workdir", help="run directory (default: runs/<preset>-<scale>-seed<seed>)")
+  p.add_argument("--steps", type=int, help="training steps (default: the scale's)")
+  p.add_argument("--cache_dir", default=DEFAULT_CACHE)
+  p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
+                 help="config overrides, e.g. --set lr=3e-4 w_cycle=0.5")
+  p.add_argument("--no-progress", dest="progress", action="store_false")
+  return p.parse_args(argv)
+
+
+def list_presets() -> str:
+  from cccjax.config import PRESETS
+  width = max(map(len, PRESETS))
+  return "\n".join(f"{name:<{width}}  {row}" for name, (_, _, row) in PRESETS.items())
+
+
+def _parse_overrides(items) -> dict:
+  from cccjax.config import Config
+  fixed = ("preset", "follower", "method", "scale")
+  allowed = sorted(f.name for f in dataclasses.fields(Config) if f.name not in fixed)
+  out = {}
+  for item in items:
+    name, sep, value = item.partition("=")
+    if not sep or name not in allowed:
+      raise UsageError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {allowed}")
+    try:
+      out[name] = json.loads(value)  # numbers and booleans; anything else stays a string
+    except json.JSONDecodeError:
+      out[name] = value
+  return out
+
+
+def build_config(args):
+  from cccjax import config as config_lib
+  if args.preset not in config_lib.PRESETS:
+    raise UsageError(f"unknown preset {args.preset!r}; valid presets:\n{list_presets()}")
+  return config_lib.make_config(args.preset, args.scale, seed=args.seed, steps=args.steps,
+                                **_parse_overrides(args.set))
+
+
+def resolve_data(args, cfg) -> dict:
+  """Where the data comes from, as recorded in config.json."""
+  if args.data == "synthetic":
+    if args.data_dir:
+      root = args.data_dir
+    else:
+      from cccjax.data import synthetic
+      root = synthetic.ensure_world(os.path.join(args.cache_dir, "worlds"), cfg.s.world,
+                                    args.world_seed)
+  else:
+    root = args.data_dir
+    if not root:
+      raise UsageError("--data r2r needs --data_dir (e.g. ../shared/data/r2r)")
+  if not os.path.isdir(root):
+    raise UsageError(f"--data_dir {root}: directory not found")
+  features = args.features
+  if features not in ("auto", "none") and not os.path.exists(features):
+    raise UsageError(f"--features {features}: feature store not found")
+  if args.data == "r2r" and features == "auto":
+    features = "none"  # real image features are a separate download (tools/convert_features.py)
+  return dict(kind=args.data, root=os.path.abspath(root), features=features,
+              world_seed=args.world_seed)
+
+
+def versions() -> dict:
+  import flax
+  import jax
+  import optax
+  import orbax.checkpoint
+  import cccjax
+  return dict(cccjax=cccjax.__version__, format=FORMAT_VERSION, jax=jax.__version__,
+              jaxlib=jax.lib.__version__, flax=flax.__version__, optax=optax.__version__,
+              orbax=orbax.checkpoint.__version__, numpy=np.__version__,
+              python=platform.python_version())
+
+
+def device_info() -> dict:
+  import jax
+  d = jax.devices()[0]
+  return dict(platform=d.platform, kind=d.device_kind, count=jax.device_count(),
+              cpu=platform.processor() or platform.machine(), cores=os.cpu_count(),
+              xla_flags=os.environ.get("XLA_FLAGS", ""))
+
+
+def check_run_dir(workdir: str, record: dict) -> bool:
+  """True when resuming. A directory from another preset, scale, seed, data or version is refused."""
+  path = os.path.join(workdir, "config.json")
+  if not os.path.exists(path):
+    if os.path.isdir(workdir) and os.listdir(workdir):
+      raise UsageError(f"--workdir {workdir}: not empty and not a run directory (no config.json)")
+    return False
+  with open(path) as f:
+    old = json.load(f)
+  for key in ("config", "data", "feature_dim"):
+    if old.get(key) != record[key]:
+      raise UsageError(f"--workdir {workdir}: a run with a different {key} "
+                       f"({json.dumps(old.get(key))[:200]} vs {json.dumps(record[key])[:200]});"
+                       " use another --workdir")
+  if old["versions"]["format"] != record["versions"]["format"] or \
+      old["versions"]["cccjax"] != record["versions"]["cccjax"]:
+    raise UsageError(f"--workdir {workdir}: written by cccjax {old['versions']['cccjax']}"
+                     f" (format {old['versions']['format']}); this is {record['versions']['cccjax']}")
+  return True
+
+
+class MetricsLog:
+  """metrics.jsonl; on resume, entries after the restored step are dropped (they are redone)."""
+
+  def __init__(self, path: str, keep_until: int):
+    self.path = path
+    rows = []
+    if os.path.exists(path):
+      with open(path) as f:
+        for line in f:
+          try:
+            row = json.loads(line)
+          except json.JSONDecodeError:
+            break  # a line cut by a kill
+          if row["step"] <= keep_until:
+            rows.append(row)
+    self.rows = rows
+    with open(path, "w") as f:
+      f.writelines(json.dumps(r, sort_keys=True) + "\n" for r in rows)
+
+  def write(self, row: dict) -> None:
+    self.rows.append(row)
+    with open(self.path, "a") as f:
+      f.write(json.dumps(row, sort_keys=True) + "\n")
+      f.flush()
+      os.fsync(f.fileno())
+
+
+def _floats(d: dict) -> dict:
+  return {k: (float(np.mean(v)) if v is not None else None) for k, v in d.items()}
+
+
+def batch_indices(seed: int, step: int, n: int, size: int, stream: int) -> np.ndarray:
+  """Batches are a pure function of (seed, step): a resumed run draws the same ones."""
+  rng = np.random.default_rng([seed, stream, step])
+  return rng.choice(n, size=size, replace=size > n)
+
+
+def train(args, cfg, data: dict) -> dict:
+  import jax
+  from cccjax import checkpoint, evaluate, sim
+  from cccjax import train as train_lib
+  from cccjax.data import dataset as dataset_lib, r2r
+  from cccjax.models import param_count
+
+  ds = dataset_lib.load_dataset(data["root"], splits=("train", "val_seen", "val_unseen"),
+                                features=data["features"], cache_dir=args.cache_dir)
+  workdir = args.workdir or os.path.join("runs", f"{cfg.preset}-{cfg.scale}-seed{cfg.seed}")
+  record = dict(config=cfg.to_json(), data=data, feature_dim=ds.feature_dim,
+                versions=versions(), device=device_info())
+  resuming = check_run_dir(workdir, record)
+  os.makedirs(workdir, exist_ok=True)
+  if not resuming:
+    with open(os.path.join(workdir, "config.json"), "w") as f:
+      json.dump(record, f, indent=1, sort_keys=True)
+
+  world = sim.make_world(ds.graphs(), ds.features)
+  agents = train_lib.make_agents(cfg, len(ds.vocab), ds.feature_dim)
+  state = train_lib.init_state(cfg, agents)
+  latest = checkpoint.Checkpoints(os.path.join(workdir, "ckpt"), max_to_keep=2)
+  best = checkpoint.Checkpoints(os.path.join(workdir, "ckpt_best"), max_to_keep=1)
+  restored = latest.restore(state) if resuming else None
+  if restored is not None:
+    state = restored
+  start = int(state.step)
+  log = MetricsLog(os.path.join(workdir, "metrics.jsonl"), keep_until=start)
+  best_sr = max([r["val_unseen"]["sr"] for r in log.rows if r["kind"] == "eval"], default=-1.0)
+  if start == 0:
+    print(f"{cfg.preset} ({cfg.follower} follower, method {cfg.method.name}), scale {cfg.scale},"
+          f" {cfg.num_steps} steps, data {data['root']} (F = {ds.feature_dim}); parameters: " +
+          ", ".join(f"{a} {param_count(state.params[a]):,}" for a in train_lib.AGENTS))
+  else:
+    print(f"resuming {workdir} at step {start}")
+
+  train_eps = ds.splits["train"]
+  unlabeled = r2r.sample_paths(ds.arrays, ds.index, ds.split_scans("train"),
+                               num=max(len(train_eps), 1000), seed=cfg.seed)
+  step_fn = train_lib.make_phased_step(cfg, agents)
+  fol_eval = evaluate.make_follower_eval(agents.follower, cfg.s.horizon)
+  s = cfg.s
+  log_every = max(1, min(50, cfg.num_steps // 20))
+  ckpt_every = max(log_every, min(s.eval_every, 200))
+
+  def run_eval(st, step):
+    row = dict(step=step, kind="eval")
+    for split in ("val_seen", "val_unseen"):
+      summary, _, _ = evaluate.evaluate_follower(fol_eval, st.params["follower"], world,
+                                                 ds.splits[split], s.eval_batch)
+      row[split] = summary
+    return row
+
+  from tqdm import tqdm
+  bar = tqdm(total=cfg.num_steps, initial=start, disable=not args.progress, dynamic_ncols=True,
+             desc=cfg.preset, file=sys.stdout)
+  t0, compiled_at = time.time(), None
+  for i in range(start, cfg.num_steps):
+    lab = train_eps.take(batch_indices(cfg.seed, i, len(train_eps), cfg.batch_size, 0))
+    unl = unlabeled.take(batch_indices(cfg.seed, i, len(unlabeled), s.unlabeled_batch, 1))
+    state, m = step_fn(world, state, lab, unl, i)
+    done = i + 1
+    bar.update(1)
+    if done % log_every == 0 or done == cfg.num_steps or compiled_at is None:
+      m = _floats(jax.device_get(m))
+      if not math.isfinite(m["loss"]):
+        bad = {k: v for k, v in m.items() if v is not None and not math.isfinite(v)}
+        raise FloatingPointError(
+            f"non-finite loss at step {done} (non-finite terms: {sorted(bad)}); the last good"
+            f" checkpoint is step {latest.steps()[-1] if latest.steps() else 0} in {workdir}/ckpt")
+      if compiled_at is None:
+        compiled_at = time.time() - t0
+        m["compile_s"] = compiled_at
+      log.write(dict(step=done, kind="train", **m))
+      bar.set_postfix(loss=f"{m['loss']:.2f}", il=f"{m['il']:.2f}",
+                      nll=f"{m.get('nll', float('nan')):.2f}")
+    if done % s.eval_every == 0 or done == cfg.num_steps:
+      row = run_eval(state, done)
+      log.write(row)
+      sr = row["val_unseen"]["sr"]
+      bar.write(f"step {done}: val_seen SR {row['val_seen']['sr']:.3f}, val_unseen SR {sr:.3f}")
+      if sr > best_sr:
+        best_sr = sr
+        best.save(state, done)
+    if done % ckpt_every == 0 or done == cfg.num_steps:
+      latest.save(state, done)
+  bar.close()
+  results = final_results(cfg, ds, world, agents, state, data, args)
+  with open(os.path.join(workdir, "results.json"), "w") as f:
+    json.dump(results, f, indent=1, sort_keys=True)
+  table = results_table(results)
+  with open(os.path.join(workdir, "results.md"), "w") as f:
+    f.write(table + "\n")
+  try:
+    from experiments import plots
+    plots.learning_curves(log.rows, os.path.join(workdir, "plots", "learning_curves.png"), cfg.preset)
+  except ImportError:
+    pass
+  latest.close()
+  best.close()
+  print(table)
+  print(f"run directory: {workdir}")
+  return results
+
+
+def final_results(cfg, ds, world, agents, state, data, args) -> dict:
+  """Follower and speaker of the final state beside the random agent / trivial speaker."""
+  from cccjax import evaluate
+  s = cfg.s
+  fol_eval = evaluate.make_follower_eval(agents.follower, s.horizon)
+  spk_eval = evaluate.make_speaker_eval(agents.speaker, s.max_decode)
+  train_texts = evaluate.split_texts(os.path.join(data["root"], "annotations", "R2R_train.json"))
+  trivial = evaluate.most_frequent_instruction(train_texts)
+  out = {}
+  for split in ("val_seen", "val_unseen"):
+    eps = ds.splits[split]
+    texts = evaluate.split_texts(os.path.join(data["root"], "annotations", f"R2R_{split}.json"))
+    fol, _, _ = evaluate.evaluate_follower(fol_eval, state.params["follower"], world, eps,
+                                           s.eval_batch)
+    rnd = evaluate.evaluate_baseline(world, eps, "random", cfg.seed)
+    spk, _ = evaluate.evaluate_speaker(spk_eval, state.params["speaker"], world, eps, ds.vocab,
+                                       s.eval_batch, texts)
+    from cccjax import text_metrics
+    triv = text_metrics.caption_metrics(texts, {p: trivial for p in evaluate.path_groups(eps)})
+    out[split] = dict(follower=fol, random=rnd, speaker=spk, trivial_speaker=triv)
+  return dict(preset=cfg.preset, scale=cfg.scale, seed=cfg.seed, steps=cfg.num_steps, splits=out)
+
+
+def results_table(results: dict) -> str:
+  fmt = lambda v: "n/a" if v is None else f"{v:.3f}"
+  lines = [f"## {results['preset']} ({results['scale']} scale, seed {results['seed']},"
+           f" {results['steps']} steps)", "",
+           "| split | agent | SR | SPL | NE | OSR | TL | nDTW |", "|---|---|---|---|---|---|---|---|"]
+  for split, r in results["splits"].items():
+    for name, key in (("random agent", "random"), ("follower", "follower")):
+      lines.append(f"| {split} | {name} | " + " | ".join(fmt(r[key][k]) for k in RESULT_KEYS) + " |")
+  lines += ["", "| split | speaker | BLEU-1 | BLEU-4 | CIDEr | METEOR | ROUGE-L | SPICE |",
+            "|---|---|---|---|---|---|---|---|"]
+  for split, r in results["splits"].items():
+    for name, key in (("most frequent train instruction", "trivial_speaker"), ("speaker", "speaker")):
+      lines.append(f"| {split} | {name} | " + " | ".join(fmt(r[key][k]) for k in TEXT_KEYS) + " |")
+  lines.append("")
+  lines.append("SPICE: n/a (its Stanford CoreNLP models are a download that is not available here).")
+  return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+  from cccjax.data.features import FeatureStoreError
+  from cccjax.data.graphs import GraphError
+  from cccjax.data.r2r import EpisodeError
+  args = parse_args(argv)
+  if args.list:
+    print(list_presets())
+    return 0
+  try:
+    cfg = build_config(args)
+    data = resolve_data(args, cfg)
+    train(args, cfg, data)
+  except (UsageError, FileNotFoundError, GraphError, EpisodeError, FeatureStoreError) as err:
+    print(f"error: {err}", file=sys.stderr)
+    return 2
+  except FloatingPointError as err:
+    print(f"error: {err}", file=sys.stderr)
+    return 3
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())
