@@ -77,7 +77,7 @@ SCALE_SETTINGS: dict[str, Scale] = {
                    max_decode=16, route_len=7, steps=6, pretrain_steps=2, eval_every=3,
                    eval_batch=16, lr=1e-3),
     "cpu": Scale(world="small", batch=32, unlabeled_batch=16, horizon=10, low_teacher_horizon=32,
-                 max_decode=32, route_len=8, steps=1500, pretrain_steps=500, eval_every=250,
+                 max_decode=32, route_len=8, steps=1200, pretrain_steps=400, eval_every=200,
                  eval_batch=128, lr=1e-3),
     "paper": Scale(world="large", batch=64, unlabeled_batch=64, horizon=35, low_teacher_horizon=60,
                    max_decode=80, route_len=20, steps=80000, pretrain_steps=20000,
@@ -165,6 +165,7 @@ PRESETS.update({
     "sf_creator_l2": ("sf", "creator_l2", "Supp. Table 5: creator with L_l2 only"),
     "sf_creator_adv": ("sf", "creator_adv", "Supp. Table 5: creator with L_adv only"),
 })
+TABLE1 = tuple(f"{f}_{m}" for f in ("seq2seq", "sf", "rcm") for m in ("base", "bt", "ccc"))
 TABLE4 = ("sf_base", "sf_cyc_a", "sf_cyc_x", "sf_cyc_ax", "sf_cyc_axu", "sf_cf_noref", "sf_cf_ref",
           "sf_ccc")
 

@@ -21,6 +21,17 @@ from cccjax.models.follower import LOW_START, Follower, LowObs
 MODES = ("teacher", "sample", "greedy")
 
 
+def scan(body, carry, xs, python_loop: bool = False):
+  """`lax.scan`, or the same body in a Python loop (for checking the two agree)."""
+  if not python_loop:
+    return jax.lax.scan(body, carry, xs)
+  outs = []
+  for t in range(len(xs)):
+    carry, out = body(carry, xs[t])
+    outs.append(out)
+  return carry, jax.tree.map(lambda *x: jnp.stack(x), *outs)
+
+
 class Scene(NamedTuple):
   """Visual overrides for the viewpoints of a path: a counterfactual environment."""
   nodes: jax.Array  # (B, P) int32 viewpoints whose features are replaced
@@ -115,14 +126,16 @@ class Rollout(NamedTuple):
   final: sim.SimState
 
 
-def _entropy(logp):
-  p = jnp.exp(logp)
-  return -jnp.sum(jnp.where(p > 0, p * logp, 0.0), axis=-1)
+def _entropy(logp, mask):
+  """Entropy over the valid actions; masked log-probs (-inf) are replaced before the product so
+  that its gradient stays finite."""
+  safe = jnp.where(mask, logp, 0.0)
+  return -jnp.sum(jnp.where(mask, jnp.exp(safe) * safe, 0.0), axis=-1)
 
 
 def follow(follower: Follower, params, world: sim.World, batch: dict, tokens, tok_mask, key,
            mode: str, horizon: int, scene: Scene | None = None, env_mask=None,
-           train: bool = True) -> Rollout:
+           train: bool = True, python_loop: bool = False) -> Rollout:
   """Runs the follower on instructions `tokens` from each episode's start for `horizon` steps."""
   if mode not in MODES:
     raise ValueError(f"unknown rollout mode {mode!r}; expected one of {MODES}")
@@ -163,12 +176,12 @@ def follow(follower: Follower, params, world: sim.World, batch: dict, tokens, to
       new = sim.step(world, st, action)
       reward = sim.reward(world, st, new, action)
     logp = jnp.take_along_axis(logp_all, action[:, None], 1)[:, 0]
-    out = (action, jnp.where(running, logp, 0.0), jnp.where(running, _entropy(logp_all), 0.0),
+    out = (action, jnp.where(running, logp, 0.0), jnp.where(running, _entropy(logp_all, mask), 0.0),
            value, reward, running, new.node, new.view, running & (action != stop))
     return (new, fs, action), out
 
   prev0 = jnp.full((B,), LOW_START, jnp.int32)
-  (final, fs, prev), out = jax.lax.scan(body, (st0, fstate, prev0), jnp.arange(horizon))
+  (final, fs, prev), out = scan(body, (st0, fstate, prev0), jnp.arange(horizon), python_loop)
   action, logp, ent, value, reward, mask, nodes, views, valid = out
   # Bootstrap value for episodes still running at the horizon: one more critic evaluation.
   visual = scene_visual(world, final, scene)

@@ -188,6 +188,7 @@ def train(args, cfg, data: dict) -> dict:
   from cccjax.data import dataset as dataset_lib, r2r
   from cccjax.models import param_count
 
+  t_start = time.time()
   ds = dataset_lib.load_dataset(data["root"], splits=("train", "val_seen", "val_unseen"),
                                 features=data["features"], cache_dir=args.cache_dir)
   workdir = args.workdir or os.path.join("runs", f"{cfg.preset}-{cfg.scale}-seed{cfg.seed}")
@@ -282,7 +283,8 @@ def train(args, cfg, data: dict) -> dict:
   latest.close()
   best.close()
   print(table)
-  print(f"run directory: {workdir}")
+  print(f"run directory: {workdir}; wall time {time.time() - t_start:.0f} s"
+        f" (first step, compile included: {compiled_at or 0:.0f} s)")
   return results
 
 

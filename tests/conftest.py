@@ -56,3 +56,34 @@ def r2r_world(r2r_graphs):
   from cccjax.data import graphs
   arrays, index = r2r_graphs
   return sim.make_world(graphs.with_feature_rows(arrays, index, None))
+
+
+def pytest_addoption(parser):
+  parser.addoption("--all-presets", action="store_true", default=False,
+                   help="also run one train_step of every ablation preset (about a minute each)")
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _compilation_cache(tmp_path_factory):
+  """One persistent XLA cache per test session: identical programs (the same preset in a test
+  and in a run subprocess) compile once."""
+  import jax
+  path = str(tmp_path_factory.mktemp("xla-cache"))
+  jax.config.update("jax_compilation_cache_dir", path)
+  jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+  jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+  os.environ["JAX_COMPILATION_CACHE_DIR"] = path
+  return path
+
+
+@pytest.fixture(scope="session")
+def tiny_world_dir(tmp_path_factory):
+  """The built-in synthetic world at its tiny size (generated in about a second)."""
+  from cccjax.data import synthetic
+  return synthetic.ensure_world(str(tmp_path_factory.mktemp("worlds")), "tiny", 0)
+
+
+@pytest.fixture(scope="session")
+def tiny_world(tiny_world_dir, tmp_path_factory):
+  from cccjax.data import dataset
+  return dataset.load_dataset(tiny_world_dir, cache_dir=str(tmp_path_factory.mktemp("tw-cache")))

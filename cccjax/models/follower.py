@@ -89,7 +89,7 @@ class _TextEncoder(nn.Module):
     enc = SeqEncoder(self.cfg.hidden, self.bidirectional)(x, tok_mask)
     init = nn.Dense(self.cfg.hidden, name="h0_proj")
     if self.bidirectional:
-      # EnvDrop --subout max. Choice (paper silent): padding is excluded from the max (A2 quirk not kept).
+      # EnvDrop --subout max. Choice (paper silent): padding is left out of the max (A2 quirk dropped).
       h0 = jnp.tanh(init(masked_max(enc.outputs, tok_mask)))
     else:
       h0 = jnp.tanh(init(enc.final.h))  # SF / Seq2Seq: tanh(Linear(h_T))
@@ -124,12 +124,13 @@ class EnvDropFollower(_FollowerBase):
     self.cand_att = SoftDotAttention()
     self.critic = Critic(c.hidden, c.dropout)
 
-  def encode(self, tokens, tok_mask, train: bool = False):
+  def encode(self, tokens: jax.Array, tok_mask: jax.Array, train: bool = False):
+    # tokens: (B, L) int32; tok_mask: (B, L) bool -> ctx (B, L, H), ctx_mask (B, L), state
     ctx, state = self.text(tokens, tok_mask, not train)
     return ctx, tok_mask, self._start(ctx, state)
 
-  def step(self, state: FollowerState, obs: Any, ctx, ctx_mask, train: bool = False,
-           env_mask=None):
+  def step(self, state: FollowerState, obs: Any, ctx: jax.Array, ctx_mask: jax.Array,
+           train: bool = False, env_mask: jax.Array | None = None):
     # ctx: (B, L, H); ctx_mask: (B, L) bool; env_mask: (B, F) or None
     det = not train
     check_view_dim(obs.pano, self.feat_dim, "pano")
@@ -147,7 +148,7 @@ class EnvDropFollower(_FollowerBase):
 
 
 class SpeakerFollowerFollower(_FollowerBase):
-  """REFERENCE A4: unidirectional encoder, visual attention with the previous action, eltwise scoring."""
+  """REFERENCE A4: uni-LSTM encoder, visual attention fed the previous action, eltwise scoring."""
 
   def setup(self):
     c = self.cfg
@@ -165,12 +166,13 @@ class SpeakerFollowerFollower(_FollowerBase):
     # Choice (paper silent): SF has no critic; an EnvDrop-style one on h1 serves A2C presets.
     self.critic = Critic(c.hidden, c.dropout)
 
-  def encode(self, tokens, tok_mask, train: bool = False):
+  def encode(self, tokens: jax.Array, tok_mask: jax.Array, train: bool = False):
+    # tokens: (B, L) int32; tok_mask: (B, L) bool -> ctx (B, L, H), ctx_mask (B, L), state
     ctx, state = self.text(tokens, tok_mask, not train)
     return ctx, tok_mask, self._start(ctx, state)
 
-  def step(self, state: FollowerState, obs: Any, ctx, ctx_mask, train: bool = False,
-           env_mask=None):
+  def step(self, state: FollowerState, obs: Any, ctx: jax.Array, ctx_mask: jax.Array,
+           train: bool = False, env_mask: jax.Array | None = None):
     det = not train
     check_view_dim(obs.pano, self.feat_dim, "pano")
     pano = self.feat_drop(obs.pano, det, env_mask)
@@ -200,16 +202,17 @@ class Seq2SeqFollower(_FollowerBase):
     self.out = nn.Dense(NUM_LOW_ACTIONS)
     self.critic = Critic(c.hidden, c.dropout)
 
-  def encode(self, tokens, tok_mask, train: bool = False):
+  def encode(self, tokens: jax.Array, tok_mask: jax.Array, train: bool = False):
+    # tokens: (B, L) int32; tok_mask: (B, L) bool -> ctx (B, L, H), ctx_mask (B, L), state
     ctx, state = self.text(tokens, tok_mask, not train)
     return ctx, tok_mask, self._start(ctx, state)
 
-  def step(self, state: FollowerState, obs: Any, ctx, ctx_mask, train: bool = False,
-           env_mask=None):
+  def step(self, state: FollowerState, obs: Any, ctx: jax.Array, ctx_mask: jax.Array,
+           train: bool = False, env_mask: jax.Array | None = None):
     det = not train
     check_view_dim(obs.front, self.feat_dim, "front")
     front = obs.front if env_mask is None else env_drop(obs.front, self.feat_dim, env_mask)
-    # Choice (paper silent): the front view keeps its 128 angle dims (A5 used the 2048 visual dims only).
+    # Choice (paper silent): the front view keeps its 128 angle dims (A5 read the 2048 visual dims).
     # A5: plain dropout on [action embedding; view]; no separate feature dropout.
     x = jnp.concatenate([self.act_embed(obs.prev_action), front], -1)
     lstm, h1 = self.lstm(state.lstm, self.drop(x, deterministic=det))

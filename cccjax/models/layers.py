@@ -40,7 +40,8 @@ class ModelConfig:
 
 _SCALES = {
     "paper": dict(wemb=256, hidden=512, aemb=64, low_aemb=32, dot_dim=256),
-    "cpu": dict(wemb=64, hidden=128, aemb=32, low_aemb=16, dot_dim=64),
+    # Choice: lighter speaker dropout at the cpu scale, where a few thousand steps must suffice.
+    "cpu": dict(wemb=64, hidden=128, aemb=32, low_aemb=16, dot_dim=64, speaker_dropout=0.3),
     "smoke": dict(wemb=16, hidden=32, aemb=8, low_aemb=8, dot_dim=16),
 }
 

@@ -43,7 +43,8 @@ class SpeakerModule(nn.Module):
     self.mem_att = SoftDotAttention(tilde=True)
     self.proj = nn.Dense(c.vocab_size)
 
-  def encode(self, pano, act, route_mask, train: bool = False, env_mask=None):
+  def encode(self, pano: jax.Array, act: jax.Array, route_mask: jax.Array, train: bool = False,
+             env_mask: jax.Array | None = None):
     # pano: (B, T, 36, D); act: (B, T, D) zeros at STOP; route_mask: (B, T) bool; env_mask: (B, F)
     det = not train
     check_view_dim(pano, self.feat_dim, "pano")
@@ -56,7 +57,7 @@ class SpeakerModule(nn.Module):
     memory = self.drop(self.post_enc(x, route_mask).outputs, deterministic=det)
     return memory, route_mask
 
-  def _readout(self, h, memory, mem_mask, det: bool):
+  def _readout(self, h: jax.Array, memory: jax.Array, mem_mask: jax.Array, det: bool):
     # h: (B, ..., H) decoder LSTM outputs -> logits (B, ..., V)
     h = self.drop(h, deterministic=det)
     if h.ndim == 3:  # (B, L, H): every position attends over the same memory (einsum broadcasts)
@@ -64,14 +65,16 @@ class SpeakerModule(nn.Module):
     x = self.mem_att(h, memory, mem_mask).h_tilde
     return self.proj(self.drop(x, deterministic=det))
 
-  def decode_step(self, carry: LSTMState, prev_token, memory, mem_mask, train: bool = False):
+  def decode_step(self, carry: LSTMState, prev_token: jax.Array, memory: jax.Array,
+                  mem_mask: jax.Array, train: bool = False):
     # prev_token: (B,) int32; memory: (B, T, H); mem_mask: (B, T) -> carry, logits (B, V)
     det = not train
     x = self.drop(self.embed(prev_token), deterministic=det)
     carry, h = self.dec_lstm(carry, x)
     return carry, self._readout(h, memory, mem_mask, det)
 
-  def teacher_force(self, memory, mem_mask, tokens, tok_mask, train: bool = False):
+  def teacher_force(self, memory: jax.Array, mem_mask: jax.Array, tokens: jax.Array,
+                    tok_mask: jax.Array, train: bool = False):
     # tokens: (B, L) int32; tok_mask: (B, L) bool -> logp (B, L-1), mask (B, L-1)
     det = not train
     inp, target = tokens[:, :-1], tokens[:, 1:]
@@ -141,8 +144,8 @@ class Speaker:
     """Samples (or takes the argmax of) max_len - 1 words after BOS with a fixed-length lax.scan."""
     b = memory.shape[0]
     vocab = self.module.cfg.vocab_size
-    # UNK is forbidden as in EnvDrop. Choice (paper silent): PAD and BOS too, so that tok_mask is exactly
-    # "not PAD" and BOS appears only first.
+    # UNK is forbidden as in EnvDrop. Choice (paper silent): PAD and BOS too, so that tok_mask is
+    # exactly "not PAD" and BOS appears only first.
     banned = jnp.zeros((vocab,), bool).at[jnp.array([PAD, UNK, self.bos])].set(True)
     if rng is None:
       if not greedy or train:

@@ -1,0 +1,213 @@
+"""The creator c: (E, X, A) -> Ē (paper Eq. 10-11) and the discriminator d(V, X, A) (Eq. 12).
+
+Creator, per route step t and view k (only the visual F dims are mixed; the angle dims stay):
+  u = h^c_T,  h^c_t = LSTM^c([V_t, a_t, X_t], h^c_{t-1})              (Eq. 10)
+  q_k = softmax_j(v^r_j . v_k),  g_k = sum_j q_kj v^r_j                (Eq. 11, j over V^r_t's 36 views)
+  λ_k = sigmoid(u^T W3 v_k),  v̄_k = λ_k v_k + (1 - λ_k) g_k
+V^r_t is the panorama of another episode at the same step t, chosen by the caller (REFERENCE A6).
+λ and cf_pano are computed at every step; losses must mask them with route_mask.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from cccjax.constants import ANGLE_FEAT_DIM, EOS, NUM_VIEWS, PAD
+from cccjax.models.layers import (LSTM, LSTMState, ModelConfig, SeqEncoder, SoftDotAttention,
+                                  check_view_dim, masked_max, rngs_for)
+
+
+class _RouteStep(nn.Module):
+  """One co-attention step along the route: instruction attention (and view attention) with query
+  h_{t-1}, then a masked LSTM step. Scanned over t by `_RouteLSTM`."""
+  hidden: int
+  view_attention: bool  # False: the views enter max-pooled (paper Eq. 10-11: V = max-pool(v_k))
+
+  @nn.compact
+  def __call__(self, state: LSTMState, step: tuple, ctx: jax.Array,
+               ctx_mask: jax.Array) -> tuple[LSTMState, jax.Array]:
+    # step: (views (B, 36, D), act (B, A), mask (B,) bool); ctx: (B, L, H); ctx_mask: (B, L)
+    views, act, mask = step
+    x = SoftDotAttention(name="text_att")(state.h, ctx, ctx_mask).context
+    if self.view_attention:
+      v = SoftDotAttention(name="view_att")(state.h, views).context
+    else:
+      v = views.max(axis=1)
+    return LSTM(self.hidden, name="lstm")(state, jnp.concatenate([v, act, x], -1), mask)
+
+
+_RouteLSTM = nn.scan(_RouteStep, variable_broadcast="params", split_rngs={"params": False},
+                     in_axes=(1, nn.broadcast, nn.broadcast), out_axes=1)
+
+
+class _Instruction(nn.Module):
+  """Embedding, dropout, bi-LSTM: the instruction context and a summary to start the route LSTM."""
+  cfg: ModelConfig
+
+  @nn.compact
+  def __call__(self, tokens: jax.Array, tok_mask: jax.Array,
+               deterministic: bool) -> tuple[jax.Array, LSTMState]:
+    # tokens: (B, L) int32; tok_mask: (B, L) bool
+    drop = nn.Dropout(self.cfg.dropout)
+    x = drop(nn.Embed(self.cfg.vocab_size, self.cfg.wemb)(tokens), deterministic=deterministic)
+    enc = SeqEncoder(self.cfg.hidden, bidirectional=True)(x, tok_mask)
+    h0 = jnp.tanh(nn.Dense(self.cfg.hidden, name="h0_proj")(masked_max(enc.outputs, tok_mask)))
+    return drop(enc.outputs, deterministic=deterministic), LSTMState(enc.final.c, h0)
+
+
+def mix(pano: jax.Array, ref_pano: jax.Array | None, lam: jax.Array, feat_dim: int) -> jax.Array:
+  """v̄_k = λ_k v_k + (1-λ_k) g_k on the visual dims (Eq. 11); g = 0 when ref_pano is None."""
+  # pano, ref_pano: (B, T, 36, D) float32; lam: (B, T, 36) float32
+  vis, ang = pano[..., :feat_dim], pano[..., feat_dim:]
+  if ref_pano is None:
+    # Choice (paper silent): without V^r, g_k = 0, i.e. replaced views are masked out ("randomly masking
+    # a part of the original scene", Table 4), with λ still learned.
+    g = jnp.zeros_like(vis)
+  else:
+    ref = ref_pano[..., :feat_dim]
+    # Choice (paper silent): the correlation uses the visual dims only, unscaled as in Eq. 11.
+    q = jax.nn.softmax(jnp.einsum("btkf,btjf->btkj", vis, ref), axis=-1)
+    g = jnp.einsum("btkj,btjf->btkf", q, ref)
+  lam = lam[..., None]
+  return jnp.concatenate([lam * vis + (1.0 - lam) * g, ang], axis=-1)
+
+
+def rebuild_action(cf_pano: jax.Array, act: jax.Array, act_view: jax.Array,
+                   feat_dim: int) -> jax.Array:
+  """The chosen-action features on a counterfactual panorama: visual part = cf_pano[view], angle
+  part kept from act. All zeros at STOP and padding steps (act all zeros) whatever act_view holds
+  there, and where act_view is outside 0..35 (REFERENCE A6 item 4: no `candidate[-1]` leak)."""
+  # cf_pano: (B, T, 36, D); act: (B, T, D) zeros at STOP; act_view: (B, T) int32 view of each action
+  is_move = jnp.any(act[..., feat_dim:] != 0, axis=-1) & (act_view >= 0) & (act_view < NUM_VIEWS)
+  view = jnp.clip(act_view, 0, NUM_VIEWS - 1)  # clamp before the gather, then mask
+  vis = jnp.take_along_axis(cf_pano[..., :feat_dim], view[..., None, None], axis=2)[:, :, 0]
+  feat = jnp.concatenate([vis, act[..., feat_dim:]], axis=-1)
+  return jnp.where(is_move[..., None], feat, 0.0)
+
+
+class CreatorModule(nn.Module):
+  cfg: ModelConfig
+  feat_dim: int  # F, visual dims per view
+  use_reference: bool = True  # False: Table 4 "w/o reference environment"
+
+  def setup(self):
+    c = self.cfg
+    self.text = _Instruction(c)
+    self.drop = nn.Dropout(c.dropout)
+    # Choice (paper silent): the descriptor LSTM starts from the instruction summary and reads the
+    # max-pooled panorama, the full action feature and an attended instruction vector at each step.
+    self.route = _RouteLSTM(c.hidden, view_attention=False)
+    d = self.feat_dim + ANGLE_FEAT_DIM
+    # Choice (paper silent): λ reads the full view (visual + angle); W3 starts at variance 1/(H·D)
+    # so that λ starts near 0.5 instead of saturating on 2048-d features.
+    self.w3 = nn.Dense(d, use_bias=False,
+                       kernel_init=nn.initializers.normal((1.0 / (c.hidden * d)) ** 0.5))
+
+  def descriptor(self, pano: jax.Array, act: jax.Array, route_mask: jax.Array, tokens: jax.Array,
+                 tok_mask: jax.Array, train: bool = False) -> jax.Array:
+    # -> u (B, H): the route LSTM's state at each route's last valid step (Eq. 10)
+    det = not train
+    ctx, state = self.text(tokens, tok_mask, det)
+    state, _ = self.route(state, (pano, act, route_mask), ctx, tok_mask)
+    return self.drop(state.h, deterministic=det)
+
+  def create(self, pano: jax.Array, act: jax.Array, route_mask: jax.Array,
+             ref_pano: jax.Array | None, tokens: jax.Array, tok_mask: jax.Array,
+             train: bool = False) -> tuple[jax.Array, jax.Array]:
+    # pano, ref_pano: (B, T, 36, D); act: (B, T, D); route_mask: (B, T) bool -> cf_pano, lam (B, T, 36)
+    check_view_dim(pano, self.feat_dim, "pano")
+    u = self.descriptor(pano, act, route_mask, tokens, tok_mask, train)
+    lam = jax.nn.sigmoid(jnp.einsum("btkd,bd->btk", pano, self.w3(u)))
+    ref = ref_pano if self.use_reference else None
+    return mix(pano, ref, lam, self.feat_dim), lam
+
+
+class DiscriminatorModule(nn.Module):
+  """Choice (paper silent): d = an EnvDrop-like co-attention route LSTM (instruction and view attention
+  with query h_{t-1}) over geometric action embeddings, its final state read by an MLP."""
+  cfg: ModelConfig
+  feat_dim: int
+
+  def setup(self):
+    c = self.cfg
+    self.text = _Instruction(c)
+    self.drop = nn.Dropout(c.dropout)
+    self.act_embed = nn.Dense(c.aemb)
+    self.route = _RouteLSTM(c.hidden, view_attention=True)
+    self.head_hidden = nn.Dense(c.hidden)
+    self.head_out = nn.Dense(1)
+
+  def logits(self, pano: jax.Array, act: jax.Array, route_mask: jax.Array, tokens: jax.Array,
+             tok_mask: jax.Array, train: bool = False) -> jax.Array:
+    # pano: (B, T, 36, D); act: (B, T, D); route_mask: (B, T) bool -> (B,) float32 logits
+    det = not train
+    check_view_dim(pano, self.feat_dim, "pano")
+    ctx, state = self.text(tokens, tok_mask, det)
+    # Geometric action embedding only (paper §4): the visual dims of act are never read.
+    a = self.drop(jnp.tanh(self.act_embed(act[..., self.feat_dim:])), deterministic=det)
+    state, _ = self.route(state, (pano, a, route_mask), ctx, tok_mask)
+    x = self.drop(nn.relu(self.head_hidden(state.h)), deterministic=det)
+    return self.head_out(x)[..., 0]
+
+
+def _dummy_route(feat_dim: int, vocab_size: int):
+  d = feat_dim + ANGLE_FEAT_DIM
+  tokens = jnp.array([[vocab_size - 1, EOS]], jnp.int32)
+  return (jnp.zeros((1, 1, NUM_VIEWS, d)), jnp.zeros((1, 1, d)), jnp.ones((1, 1), bool), tokens,
+          tokens != PAD)
+
+
+@dataclasses.dataclass(frozen=True)
+class Creator:
+  """Pure interface of the creator; `module` is the underlying Flax module."""
+  module: CreatorModule
+
+  def init(self, rng: jax.Array):
+    pano, act, rm, tokens, tm = _dummy_route(self.module.feat_dim, self.module.cfg.vocab_size)
+    return self.module.init(rng, pano, act, rm, pano, tokens, tm, method="create")
+
+  def create(self, params, pano: jax.Array, act: jax.Array, route_mask: jax.Array,
+             ref_pano: jax.Array | None, tokens: jax.Array, tok_mask: jax.Array,
+             rng: jax.Array | None = None, train: bool = False) -> tuple[jax.Array, jax.Array]:
+    # -> cf_pano (B, T, 36, D) float32, lam (B, T, 36) float32 in (0, 1)
+    if self.module.use_reference and ref_pano is None:
+      raise ValueError("this creator uses a reference scene: pass ref_pano")
+    return self.module.apply(params, pano, act, route_mask, ref_pano, tokens, tok_mask, train,
+                             method="create", rngs=rngs_for(rng, train))
+
+  def rebuild_action(self, cf_pano: jax.Array, act: jax.Array, act_view: jax.Array) -> jax.Array:
+    return rebuild_action(cf_pano, act, act_view, self.module.feat_dim)
+
+
+@dataclasses.dataclass(frozen=True)
+class Discriminator:
+  """Pure interface of d(V, X, A) in (0, 1); use `logits` for numerically stable BCE."""
+  module: DiscriminatorModule
+
+  def init(self, rng: jax.Array):
+    pano, act, rm, tokens, tm = _dummy_route(self.module.feat_dim, self.module.cfg.vocab_size)
+    return self.module.init(rng, pano, act, rm, tokens, tm, method="logits")
+
+  def logits(self, params, pano: jax.Array, act: jax.Array, route_mask: jax.Array,
+             tokens: jax.Array, tok_mask: jax.Array, rng: jax.Array | None = None,
+             train: bool = False) -> jax.Array:
+    return self.module.apply(params, pano, act, route_mask, tokens, tok_mask, train,
+                             method="logits", rngs=rngs_for(rng, train))
+
+  def __call__(self, params, pano, act, route_mask, tokens, tok_mask, rng=None,
+               train: bool = False) -> jax.Array:
+    # -> (B,) float32 in (0, 1)
+    return jax.nn.sigmoid(self.logits(params, pano, act, route_mask, tokens, tok_mask, rng, train))
+
+
+def make_creator(cfg: ModelConfig, feat_dim: int, use_reference: bool = True) -> Creator:
+  return Creator(CreatorModule(cfg, feat_dim, use_reference))
+
+
+def make_discriminator(cfg: ModelConfig, feat_dim: int) -> Discriminator:
+  return Discriminator(DiscriminatorModule(cfg, feat_dim))

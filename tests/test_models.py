@@ -1,0 +1,565 @@
+"""Module-boundary tests for cccjax.models: shapes, masks, padding, dropout, creator/speaker rules."""
+
+import functools
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cccjax.constants import ANGLE_FEAT_DIM, EOS, NUM_LOW_ACTIONS, NUM_VIEWS, PAD, UNK
+from cccjax.models import (LowObs, PanoObs, make_creator, make_discriminator, make_follower,
+                           make_speaker, mix, model_config, rebuild_action, record_action)
+from cccjax.models.layers import (LSTM, SeqEncoder, SoftDotAttention, masked_max, masked_softmax,
+                                  reverse_valid, rngs_for, zero_state)
+
+VOCAB = 12
+BOS = VOCAB - 1
+CFG = model_config("smoke", VOCAB)
+B, K1 = 3, 4  # batch, candidate slots (3 neighbours + STOP)
+# Tiny graphs: XLA CPU optimisation time is wasted on them.
+FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+
+
+def rand(seed, shape):
+  # Host-side data: no XLA compile per shape.
+  return jnp.asarray(np.random.default_rng(seed).standard_normal(shape).astype(np.float32))
+
+
+def key(seed):
+  # rbg keys: dropout compiles several times faster on CPU than with threefry (the models do not
+  # depend on the key implementation; speaker sampling below uses the default one).
+  return jax.random.key(seed, impl="rbg")
+
+
+def tokens_padded(length):
+  """Three instructions (BOS ... EOS) right-padded to `length`."""
+  rows = [[BOS, 4, 5, 6, EOS], [BOS, 3, EOS], [BOS, 7, 8, 9, 10, 3, EOS]]
+  toks = np.full((len(rows), length), PAD, np.int32)
+  for i, r in enumerate(rows):
+    toks[i, :len(r)] = r
+  toks = jnp.asarray(toks)
+  return toks, toks != PAD
+
+
+def pano_obs(feat_dim, seed=0):
+  d = feat_dim + ANGLE_FEAT_DIM
+  cand = rand(seed + 1, (B, K1, d)).at[:, -1].set(0.0)  # STOP slot is all zeros
+  cand_mask = jnp.array([[1, 1, 1, 1], [1, 0, 0, 1], [0, 1, 0, 1]], bool)
+  return PanoObs(rand(seed, (B, NUM_VIEWS, d)), cand, cand_mask, rand(seed + 2, (B, ANGLE_FEAT_DIM)))
+
+
+def low_obs(feat_dim, seed=0):
+  return LowObs(rand(seed, (B, feat_dim + ANGLE_FEAT_DIM)), jnp.array([6, 0, 4], jnp.int32))
+
+
+def obs_for(kind, feat_dim, seed=0):
+  return low_obs(feat_dim, seed) if kind == "seq2seq" else pano_obs(feat_dim, seed)
+
+
+def route(feat_dim, t=3, seed=10):
+  d = feat_dim + ANGLE_FEAT_DIM
+  pano = rand(seed, (B, t, NUM_VIEWS, d))
+  act = rand(seed + 1, (B, t, d))
+  lengths = np.array([3, 2, 1])
+  route_mask = np.arange(t)[None, :] < lengths[:, None]
+  stop = np.arange(t)[None, :] == lengths[:, None] - 1
+  act = jnp.asarray(np.where(stop[..., None], 0.0, np.asarray(act)).astype(np.float32))
+  return pano, act, jnp.asarray(route_mask)
+
+
+def close(a, b, tol=1e-5):
+  np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=tol, atol=tol)
+
+
+def random_tree(shapes, seed=0):
+  """Random arrays shaped like an `eval_shape` tree: kernels ~ N(0, 1/fan_in), vectors ~ N(0, 0.01)."""
+  rng = np.random.default_rng(seed)
+  scale = lambda shape: 1.0 / np.sqrt(shape[0]) if len(shape) > 1 else 0.1
+  draw = lambda x: (scale(x.shape) * rng.standard_normal(x.shape)).astype(np.float32)
+  return jax.tree.map(lambda x: jnp.asarray(draw(x)), shapes)
+
+
+@functools.lru_cache(maxsize=None)
+def params_of(obj):
+  """Parameters of a facade without compiling its `init` (keeps the file fast; `test_real_init`
+  runs the real initialisers once)."""
+  return random_tree(jax.eval_shape(obj.init, jax.random.key(0)))
+
+
+def fast_jit(fn, **kw):
+  return jax.jit(fn, compiler_options=FAST_COMPILE, **kw)
+
+
+@functools.lru_cache(maxsize=None)
+def jitted(obj, name, static=("train",)):
+  """One jitted wrapper per (facade, method): repeated shapes compile once per file."""
+  return fast_jit(getattr(obj, name), static_argnames=static)
+
+
+# --------------------------------------------------------------------------------------------------
+# layers
+
+
+class _Lstm(nn.Module):
+  def setup(self):
+    self.lstm = LSTM(2)
+
+  def step(self, state, x, mask=None):
+    return self.lstm(state, x, mask)
+
+  def seq(self, state, xs, mask):
+    return self.lstm.scan(state, xs, mask)
+
+
+def apply_jit(module, method):
+  return fast_jit(functools.partial(module.apply, method=method))
+
+
+def test_lstm_step_hand_checked():
+  m = _Lstm()
+  shapes = jax.eval_shape(functools.partial(m.init, method="step"), jax.random.key(0),
+                          zero_state(1, 2), jnp.ones((1, 3)))
+  params = jax.tree.map(lambda x: jnp.zeros(x.shape), shapes)
+  params["params"]["lstm"]["cell"]["hg"]["bias"] = jnp.ones((2,))  # g = tanh(1); i = f = o = 1/2
+  step = apply_jit(m, "step")
+  s1, out1 = step(params, zero_state(1, 2), jnp.ones((1, 3)))
+  c1 = 0.5 * np.tanh(1.0)
+  close(s1.c, np.full((1, 2), c1))
+  close(out1, np.full((1, 2), 0.5 * np.tanh(c1)))
+  s2, _ = step(params, s1, jnp.ones((1, 3)))
+  close(s2.c, np.full((1, 2), 0.5 * c1 + 0.5 * np.tanh(1.0)))
+  # A masked step keeps the carry and emits zeros.
+  s3, out3 = step(params, s1, jnp.ones((1, 3)), jnp.array([False]))
+  close(s3.c, s1.c)
+  close(out3, np.zeros((1, 2)))
+
+
+def test_lstm_scan_matches_python_loop():
+  m = _Lstm()
+  xs = rand(0, (2, 5, 3))
+  mask = jnp.array([[1, 1, 1, 0, 0], [1, 1, 1, 1, 1]], bool)
+  params = random_tree(jax.eval_shape(functools.partial(m.init, method="seq"), jax.random.key(0),
+                                      zero_state(2, 2), xs, mask))
+  final, outs = apply_jit(m, "seq")(params, zero_state(2, 2), xs, mask)
+  step = apply_jit(m, "step")
+  for row, length in enumerate([3, 5]):
+    s = zero_state(1, 2)
+    for t in range(length):
+      s, o = step(params, s, xs[row:row + 1, t])
+      close(outs[row, t], o[0])
+    close(final.h[row], s.h[0])
+    close(final.c[row], s.c[0])
+  assert np.all(np.asarray(outs[0, 3:]) == 0.0)
+
+
+def test_seq_encoder_padding_does_not_leak():
+  enc = SeqEncoder(hidden=4, bidirectional=True)
+  x = rand(0, (1, 3, 5))
+  params = random_tree(jax.eval_shape(enc.init, jax.random.key(0), x, jnp.ones((1, 3), bool)))
+  run = fast_jit(enc.apply)
+  ref = run(params, x, jnp.ones((1, 3), bool))  # no padding at all
+  for length, seed in [(4, 1), (7, 2)]:
+    garbage = 100.0 * rand(seed, (1, length - 3, 5))  # padding must not matter, whatever it holds
+    out = run(params, jnp.concatenate([x, garbage], axis=1), jnp.arange(length)[None] < 3)
+    close(out.outputs[:, :3], ref.outputs)
+    assert np.all(np.asarray(out.outputs[:, 3:]) == 0.0)
+    close(out.final.h, ref.final.h)
+    close(out.final.c, ref.final.c)
+  # Forward final = output at the last valid token; backward final = backward output at token 0.
+  close(ref.final.h[:, :2], ref.outputs[:, 2, :2])
+  close(ref.final.h[:, 2:], ref.outputs[:, 0, 2:])
+
+
+def test_soft_dot_attention_hand_checked():
+  att = SoftDotAttention(tilde=True)
+  q = jnp.array([[1.0, 0.0], [0.0, 2.0]])  # (B=2, Q=2)
+  ctx = jnp.array([[[1.0, 0.0], [0.0, 1.0], [2.0, 0.0]]] * 2)  # (2, 3, 2)
+  mask = jnp.array([[True, True, False], [False, False, False]])
+  params = {"params": {"w_in": {"kernel": jnp.eye(2)},
+                       "w_out": {"kernel": jnp.concatenate([jnp.eye(2), jnp.zeros((2, 2))])}}}
+  assert (jax.tree.map(jnp.shape, params) ==
+          jax.tree.map(jnp.shape, jax.eval_shape(att.init, jax.random.key(0), q, ctx, mask)))
+  out = fast_jit(att.apply)(params, q, ctx, mask)
+  close(out.scores, [[1.0, 0.0, 2.0], [0.0, 2.0, 0.0]])  # raw, unmasked
+  e = np.exp([1.0, 0.0])
+  close(out.weights[0], [e[0] / e.sum(), e[1] / e.sum(), 0.0])
+  close(out.context[0], [e[0] / e.sum(), e[1] / e.sum()])
+  close(out.h_tilde[0], np.tanh(out.context[0]))  # W_out picks the context half
+  # A fully masked row is finite: zero weights, zero context, finite gradients.
+  close(out.weights[1], np.zeros(3))
+  close(out.context[1], np.zeros(2))
+  grad = fast_jit(jax.grad(lambda c: att.apply(params, q, c, mask).context.sum()))(ctx)
+  assert np.all(np.isfinite(np.asarray(grad)))
+
+
+def test_masked_helpers():
+  x = jnp.array([[1, 2, 3, 0], [4, 5, 0, 0]])
+  m = x != 0
+  np.testing.assert_array_equal(reverse_valid(x, m), [[3, 2, 1, 0], [5, 4, 0, 0]])
+  h = jnp.array([[[1.0], [-5.0], [9.0]], [[-3.0], [-2.0], [7.0]]])
+  hm = jnp.array([[True, True, False], [True, True, False]])
+  close(masked_max(h, hm), [[1.0], [-2.0]])
+  assert np.all(np.isfinite(np.asarray(masked_softmax(jnp.zeros((2, 3)), jnp.zeros((2, 3), bool)))))
+
+
+# --------------------------------------------------------------------------------------------------
+# followers
+
+KINDS = ["envdrop", "sf", "seq2seq"]
+
+
+def follower(kind, feat_dim=5, cfg=CFG):
+  f = make_follower(kind, cfg, feat_dim)
+  return f, params_of(make_follower(kind, CFG, feat_dim))  # dropout rates do not change the tree
+
+
+def encode(f, params, toks, tm, rng=None, train=False):
+  return jitted(f, "encode")(params, toks, tm, rng, train)
+
+
+def step(f, params, state, obs, ctx, cm, rng=None, train=False, env_mask=None):
+  return jitted(f, "step")(params, state, obs, ctx, cm, rng, train, env_mask)
+
+
+@pytest.mark.parametrize("feat_dim", [0, 5])
+@pytest.mark.parametrize("kind", KINDS)
+def test_follower_shapes_and_masks(kind, feat_dim):
+  f, params = follower(kind, feat_dim)
+  toks, tm = tokens_padded(8)
+  ctx, ctx_mask, state = encode(f, params, toks, tm)
+  assert ctx.shape == (B, 8, CFG.hidden) and ctx_mask.shape == (B, 8)
+  assert state.act_feat.shape == (B, feat_dim + ANGLE_FEAT_DIM)
+  obs = obs_for(kind, feat_dim)
+  new, logits, value = step(f, params, state, obs, ctx, ctx_mask)
+  assert value.shape == (B,) and np.all(np.isfinite(np.asarray(value)))
+  assert jax.tree.map(jnp.shape, new) == jax.tree.map(jnp.shape, state)
+  if kind == "seq2seq":
+    assert logits.shape == (B, NUM_LOW_ACTIONS) and np.all(np.isfinite(np.asarray(logits)))
+    return
+  assert logits.shape == (B, K1)
+  m = np.asarray(obs.cand_mask)
+  lg = np.asarray(logits)
+  assert np.all(lg[~m] == -np.inf) and np.all(np.isfinite(lg[m]))
+  probs = np.asarray(jax.nn.softmax(logits, axis=-1))
+  assert np.all(probs[~m] == 0.0) and np.allclose(probs.sum(-1), 1.0)
+
+
+@pytest.mark.parametrize("kind", ["envdrop", "sf"])  # seq2seq has the same encoder as sf
+def test_follower_padding_does_not_change_encoding(kind):
+  f, params = follower(kind)
+  t1, m1 = tokens_padded(8)
+  t2, m2 = tokens_padded(11)
+  ctx1, _, s1 = encode(f, params, t1, m1)
+  ctx2, _, s2 = encode(f, params, t2, m2)
+  close(ctx1 * m1[..., None], ctx2[:, :8] * m2[:, :8, None])
+  close(s1.lstm.h, s2.lstm.h)
+  close(s1.lstm.c, s2.lstm.c)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_follower_dropout(kind):
+  f, params = follower(kind)
+  toks, tm = tokens_padded(8)
+  obs = obs_for(kind, 5)
+
+  def run(seed, train):
+    rng = key(seed)
+    ctx, cm, st = encode(f, params, toks, tm, jax.random.fold_in(rng, 0), train)
+    return np.asarray(step(f, params, st, obs, ctx, cm, jax.random.fold_in(rng, 1), train)[1])
+
+  # train=False passes no rng to flax (a Dropout that still drew would raise), so eval is rng-free.
+  assert rngs_for(key(1), False) == {}
+  ctx, cm, st = encode(f, params, toks, tm)
+  off = np.asarray(step(f, params, st, obs, ctx, cm)[1])
+  np.testing.assert_array_equal(off, np.asarray(step(f, params, st, obs, ctx, cm)[1]))
+  np.testing.assert_array_equal(run(1, True), run(1, True))
+  assert not np.allclose(run(1, True), run(2, True))
+  assert not np.allclose(run(1, True), off)
+
+
+@pytest.mark.parametrize("kind", ["envdrop", "sf"])
+def test_env_mask_replaces_feature_dropout(kind):
+  f0, params = follower(kind)
+  toks, tm = tokens_padded(8)
+  ctx, cm, st = encode(f0, params, toks, tm)  # the encoder in eval mode ignores dropout rates
+  st = st._replace(act_feat=rand(5, st.act_feat.shape))
+  obs = pano_obs(5)
+  # Only feature dropout is on, and it is strong: any leftover would show.
+  f = make_follower(kind, model_config("smoke", VOCAB, dropout=0.0, feat_dropout=0.9), 5)
+  k = key(3)
+  ref = step(f, params, st, obs, ctx, cm)[1]
+  close(step(f, params, st, obs, ctx, cm, k, True, jnp.ones((B, 5)))[1], ref)
+  assert not np.allclose(np.asarray(step(f, params, st, obs, ctx, cm, k, True)[1]),
+                         np.asarray(ref))
+  # A zero mask is the same as zeroing the visual dims of every input.
+  zero_vis = lambda x: jnp.asarray(np.asarray(x) * (np.arange(x.shape[-1]) >= 5))
+  obs0 = PanoObs(zero_vis(obs.pano), zero_vis(obs.cand), obs.cand_mask, obs.heading_feat)
+  st0 = st._replace(act_feat=zero_vis(st.act_feat))
+  close(step(f, params, st, obs, ctx, cm, k, True, jnp.zeros((B, 5)))[1],
+        step(f, params, st0, obs0, ctx, cm)[1])
+
+
+def test_seq2seq_env_mask_zeroes_front_visual():
+  f, params = follower("seq2seq")
+  toks, tm = tokens_padded(8)
+  ctx, cm, st = encode(f, params, toks, tm)
+  obs = low_obs(5)
+  obs0 = obs._replace(front=obs.front.at[:, :5].set(0.0))
+  masked = step(f, params, st, obs, ctx, cm, None, False, jnp.zeros((B, 5)))[1]
+  close(masked, step(f, params, st, obs0, ctx, cm)[1])
+  assert not np.allclose(np.asarray(masked), np.asarray(step(f, params, st, obs, ctx, cm)[1]))
+
+
+def test_record_action_feeds_speaker_follower():
+  f, params = follower("sf")
+  toks, tm = tokens_padded(8)
+  ctx, cm, st = encode(f, params, toks, tm)
+  obs = pano_obs(5)
+  action = jnp.array([1, K1 - 1, 0])  # row 1 stops
+  st2 = record_action(st, obs.cand, action)
+  feat, cand = np.asarray(st2.act_feat), np.asarray(obs.cand)
+  close(feat[0], cand[0, 1])
+  close(feat[1], np.zeros(5 + ANGLE_FEAT_DIM))
+  close(feat[2], cand[2, 0])
+  # The previous action is an input of the next SF step.
+  l1 = step(f, params, st, obs, ctx, cm)[1]
+  l2 = step(f, params, st2, obs, ctx, cm)[1]
+  assert not np.allclose(np.asarray(l1[0]), np.asarray(l2[0]))
+
+
+# --------------------------------------------------------------------------------------------------
+# speaker
+
+
+def speaker(feat_dim=5):
+  s = make_speaker(CFG, feat_dim)
+  return s, params_of(s)
+
+
+@pytest.mark.parametrize("feat_dim", [0, 5])
+def test_speaker_shapes(feat_dim):
+  s, params = speaker(feat_dim)
+  pano, act, rm = route(feat_dim)
+  memory, mem_mask = jitted(s, "encode")(params, pano, act, rm)
+  assert memory.shape == (B, 3, CFG.hidden)
+  np.testing.assert_array_equal(mem_mask, rm)
+  carry, logits = jitted(s, "decode_step")(params, s.init_carry(B), jnp.full((B,), BOS), memory,
+                                           mem_mask)
+  assert logits.shape == (B, VOCAB) and carry.h.shape == (B, CFG.hidden)
+  toks, tm = tokens_padded(8)
+  logp, mask = jitted(s, "teacher_force")(params, memory, mem_mask, toks, tm)
+  assert logp.shape == (B, 7)
+  np.testing.assert_array_equal(mask, tm[:, 1:])
+  assert np.all(np.asarray(logp) <= 0) and np.all(np.asarray(logp)[~np.asarray(mask)] == 0)
+
+
+def test_speaker_route_padding_and_dropout():
+  s, params = speaker()
+  enc, tf = jitted(s, "encode"), jitted(s, "teacher_force")
+  pano, act, rm = route(5, t=3)
+  extra = 2
+  pano2 = jnp.concatenate([pano, 50.0 * rand(1, (B, extra) + pano.shape[2:])], axis=1)
+  act2 = jnp.concatenate([act, 50.0 * rand(2, (B, extra, act.shape[-1]))], axis=1)
+  rm2 = jnp.concatenate([rm, jnp.zeros((B, extra), bool)], axis=1)
+  m1, mm1 = enc(params, pano, act, rm)
+  m2, mm2 = enc(params, pano2, act2, rm2)
+  close(m1 * rm[..., None], m2[:, :3] * rm[..., None])
+  toks, tm = tokens_padded(8)
+  close(tf(params, m1, mm1, toks, tm)[0], tf(params, m2, mm2, toks, tm)[0])
+  # Dropout: off is deterministic, on depends on the rng.
+  close(enc(params, pano, act, rm, key(1))[0], m1)
+  on = lambda seed: np.asarray(enc(params, pano, act, rm, key(seed), True)[0])
+  np.testing.assert_array_equal(on(1), on(1))
+  assert not np.allclose(on(1), on(2))
+
+
+def test_teacher_force_matches_decode_steps():
+  s, params = speaker()
+  pano, act, rm = route(5)
+  memory, mem_mask = jitted(s, "encode")(params, pano, act, rm)
+  toks, tm = tokens_padded(8)
+  logp, mask = jitted(s, "teacher_force")(params, memory, mem_mask, toks, tm)
+  carry = s.init_carry(B)
+  for t in range(7):
+    carry, logits = jitted(s, "decode_step")(params, carry, toks[:, t], memory, mem_mask)
+    lp = jnp.take_along_axis(jax.nn.log_softmax(logits), toks[:, t + 1, None], axis=-1)[:, 0]
+    close(jnp.where(mask[:, t], logp[:, t], 0.0), jnp.where(mask[:, t], lp, 0.0))
+  # More padding on the tokens changes nothing at valid positions.
+  toks2, tm2 = tokens_padded(12)
+  close(logp, jitted(s, "teacher_force")(params, memory, mem_mask, toks2, tm2)[0][:, :7])
+
+
+LMAX = 12
+
+
+def test_sample_stops_after_eos():
+  s, params = speaker()
+  params = jax.tree.map(lambda x: x, params)  # a copy: the cached tree stays untouched
+  bias = params["params"]["proj"]["bias"]
+  params["params"]["proj"]["bias"] = bias.at[EOS].add(2.0)  # make EOS likely, so rows end early
+  pano, act, rm = route(5)
+  memory, mem_mask = jitted(s, "encode")(params, pano, act, rm)
+  sample = jitted(s, "sample", ("max_len", "train"))
+  out = sample(params, memory, mem_mask, jax.random.key(7), LMAX)
+  toks, tm = np.asarray(out.tokens), np.asarray(out.tok_mask)
+  assert toks.shape == (B, LMAX) and out.logp.shape == (B, LMAX - 1)
+  assert np.all(toks[:, 0] == BOS) and not np.any(np.isin(toks[:, 1:], [UNK, BOS]))
+  np.testing.assert_array_equal(tm, toks != PAD)
+  np.testing.assert_array_equal(out.mask, tm[:, 1:])
+  ended_early = 0
+  for row in range(B):
+    eos = np.flatnonzero(toks[row] == EOS)
+    if eos.size:
+      first = eos[0]
+      ended_early += first < LMAX - 1
+      assert np.all(toks[row, first + 1:] == PAD) and not np.any(tm[row, first + 1:])
+      assert np.all(tm[row, :first + 1])
+  assert ended_early > 0
+  logp, ent, m = np.asarray(out.logp), np.asarray(out.entropy), np.asarray(out.mask)
+  assert np.all(logp[~m] == 0) and np.all(ent[~m] == 0)
+  assert np.all(logp[m] < 0) and np.all(ent[m] > 0)
+  # The returned log-probs are those of the decoding policy (UNK, PAD, BOS banned).
+  carry = s.init_carry(B)
+  for t in range(LMAX - 1):
+    carry, logits = jitted(s, "decode_step")(params, carry, out.tokens[:, t], memory, mem_mask)
+    logits = logits.at[:, jnp.array([PAD, UNK, BOS])].set(-jnp.inf)
+    lp = jnp.take_along_axis(jax.nn.log_softmax(logits), out.tokens[:, t + 1, None], axis=-1)[:, 0]
+    close(jnp.where(m[:, t], lp, 0.0), logp[:, t], tol=1e-4)
+  # Same key, same words; another key, other words.
+  again = sample(params, memory, mem_mask, jax.random.key(7), LMAX).tokens
+  other = sample(params, memory, mem_mask, jax.random.key(8), LMAX).tokens
+  np.testing.assert_array_equal(again, toks)
+  assert not np.array_equal(np.asarray(other), toks)
+
+
+def test_greedy_takes_the_argmax():
+  s, params = speaker()
+  pano, act, rm = route(5)
+  memory, mem_mask = jitted(s, "encode")(params, pano, act, rm)
+  g = jitted(s, "greedy", ("max_len", "train"))(params, memory, mem_mask, LMAX)
+  carry = s.init_carry(B)
+  for t in range(3):
+    carry, logits = jitted(s, "decode_step")(params, carry, g.tokens[:, t], memory, mem_mask)
+    best = jnp.argmax(logits.at[:, jnp.array([PAD, UNK, BOS])].set(-jnp.inf), axis=-1)
+    np.testing.assert_array_equal(np.where(g.mask[:, t], g.tokens[:, t + 1], 0),
+                                  np.where(g.mask[:, t], best, 0))
+
+
+# --------------------------------------------------------------------------------------------------
+# creator and discriminator
+
+
+def create(c, params, pano, act, rm, ref, toks, tm, rng=None, train=False):
+  return jitted(c, "create")(params, pano, act, rm, ref, toks, tm, rng, train)
+
+
+@pytest.mark.parametrize("feat_dim", [0, 5])
+def test_creator_shapes_and_lambda(feat_dim):
+  c = make_creator(CFG, feat_dim)
+  pano, act, rm = route(feat_dim)
+  toks, tm = tokens_padded(8)
+  cf, lam = create(c, params_of(c), pano, act, rm, rand(99, pano.shape), toks, tm)
+  assert cf.shape == pano.shape and lam.shape == (B, 3, NUM_VIEWS)
+  lam = np.asarray(lam)
+  assert np.all(lam > 0) and np.all(lam < 1)
+  np.testing.assert_array_equal(cf[..., feat_dim:], pano[..., feat_dim:])  # angle dims kept
+  if feat_dim == 0:
+    np.testing.assert_array_equal(cf, pano)
+  else:
+    assert not np.allclose(np.asarray(cf), np.asarray(pano))
+
+
+def test_real_init():
+  # The real initialisers: a parameter tree like the one the tests use, and λ starting unsaturated.
+  c = make_creator(CFG, 5)
+  params = fast_jit(c.init)(jax.random.key(0))
+  assert jax.tree.map(jnp.shape, params) == jax.tree.map(jnp.shape, params_of(c))
+  pano, act, rm = route(5)
+  pano = jnp.abs(pano)  # ResNet-like: non-negative
+  toks, tm = tokens_padded(8)
+  _, lam = create(c, params, pano, act, rm, pano, toks, tm)
+  assert 0.2 < float(lam.min()) and float(lam.max()) < 0.8
+
+
+def test_mix_formula():
+  f = 5
+  pano, _, _ = route(f)
+  ref = rand(3, pano.shape)
+  ones = jnp.ones(pano.shape[:3])
+  close(mix(pano, ref, ones, f), pano)  # λ = 1 keeps the scene
+  cf0 = np.asarray(mix(pano, ref, jnp.zeros_like(ones), f))  # λ = 0 gives g_k
+  v, vr = np.asarray(pano)[1, 0, 7, :f], np.asarray(ref)[1, 0, :, :f]
+  q = np.exp(vr @ v - (vr @ v).max())
+  close(cf0[1, 0, 7, :f], (q / q.sum()) @ vr)
+  close(mix(pano, None, 0.3 * ones, f)[..., :f], 0.3 * pano[..., :f])
+
+
+def test_creator_reference_use():
+  pano, act, rm = route(5)
+  toks, tm = tokens_padded(8)
+  ref1, ref2 = rand(1, pano.shape), rand(2, pano.shape)
+  c = make_creator(CFG, 5)
+  p = params_of(c)
+  a1, _ = create(c, p, pano, act, rm, ref1, toks, tm)
+  a2, _ = create(c, p, pano, act, rm, ref2, toks, tm)
+  assert not np.allclose(np.asarray(a1), np.asarray(a2))
+  c0 = make_creator(CFG, 5, use_reference=False)
+  b1, lam = create(c0, p, pano, act, rm, ref1, toks, tm)
+  b2, _ = create(c0, p, pano, act, rm, ref2, toks, tm)
+  np.testing.assert_array_equal(b1, b2)
+  close(b1[..., :5], lam[..., None] * pano[..., :5])
+
+
+def test_creator_route_padding_and_dropout():
+  c = make_creator(CFG, 5)
+  params = params_of(c)
+  pano, act, rm = route(5)
+  ref = rand(4, pano.shape)
+  toks, tm = tokens_padded(8)
+  pad = lambda x: jnp.concatenate([x, 30.0 * rand(8, (B, 2) + x.shape[2:])], axis=1)
+  rm2 = jnp.concatenate([rm, jnp.zeros((B, 2), bool)], axis=1)
+  _, lam1 = create(c, params, pano, act, rm, ref, toks, tm)
+  _, lam2 = create(c, params, pad(pano), pad(act), rm2, pad(ref), toks, tm)
+  close(lam1, lam2[:, :3])
+  run = lambda seed, train: np.asarray(
+      create(c, params, pano, act, rm, ref, toks, tm, key(seed), train)[1])
+  close(run(1, False), run(2, False))
+  np.testing.assert_array_equal(run(1, True), run(1, True))
+  assert not np.allclose(run(1, True), run(2, True))
+
+
+def test_rebuild_action_zero_at_stop():
+  f = 5
+  pano, act, rm = route(f)
+  cf = rand(5, pano.shape)
+  act_view = jnp.array([[4, 30, -1], [12, -1, 35], [-1, 0, 0]], jnp.int32)
+  out = np.asarray(fast_jit(rebuild_action, static_argnums=3)(cf, act, act_view, f))
+  cf, act = np.asarray(cf), np.asarray(act)
+  close(out[0, 0, :f], cf[0, 0, 4, :f])
+  close(out[0, 1, :f], cf[0, 1, 30, :f])
+  close(out[1, 0, :f], cf[1, 0, 12, :f])
+  close(out[0, 0, f:], act[0, 0, f:])
+  # STOP steps (zero act) stay zero whatever act_view holds (REFERENCE A6 item 4 bug not repeated).
+  for b, t in [(0, 2), (1, 1), (2, 0)]:
+    assert np.all(np.asarray(out[b, t]) == 0.0)
+
+
+@pytest.mark.parametrize("feat_dim", [0, 5])
+def test_discriminator_reads_only_action_geometry(feat_dim):
+  d = make_discriminator(CFG, feat_dim)
+  params = params_of(d)
+  pano, act, rm = route(feat_dim)
+  toks, tm = tokens_padded(8)
+
+  def prob_sum(a, p):
+    prob = d(params, p, a, rm, toks, tm)
+    return prob.sum(), prob
+
+  (g_act, g_pano), prob = fast_jit(jax.grad(prob_sum, argnums=(0, 1), has_aux=True))(act, pano)
+  prob, g_act, g_pano = np.asarray(prob), np.asarray(g_act), np.asarray(g_pano)
+  assert prob.shape == (B,) and np.all((prob > 0) & (prob < 1))
+  assert np.all(g_act[..., :feat_dim] == 0.0)
+  assert np.abs(g_act[..., feat_dim:]).max() > 0
+  assert np.abs(g_pano).max() > 0

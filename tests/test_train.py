@@ -1,0 +1,243 @@
+"""Rollouts, cycle estimators, gradient routing, learning and the train_step of every preset."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from cccjax import config, losses, rollout, sim, train
+from cccjax.constants import PAD
+from cccjax.data import r2r
+
+
+@pytest.fixture(scope="module")
+def setup(tiny_world):
+  ds = tiny_world
+  world = sim.make_world(ds.graphs(), ds.features)
+  unl = r2r.sample_paths(ds.arrays, ds.index, ds.split_scans("train"), 32, seed=0)
+  return ds, world, unl
+
+
+def _batches(ds, unl, cfg, step):
+  tr = ds.splits["train"]
+  rng = np.random.default_rng(step)
+  return (tr.take(rng.choice(len(tr), cfg.batch_size, replace=False)),
+          unl.take(rng.choice(len(unl), cfg.s.unlabeled_batch, replace=False)))
+
+
+def _finite(tree):
+  return all(bool(np.isfinite(np.asarray(x)).all()) for x in jax.tree.leaves(tree))
+
+
+# --- rollouts -----------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("follower,mode", [("sf", "sample"), ("seq2seq", "teacher")])
+def test_scan_rollout_equals_python_loop(setup, follower, mode):
+  ds, world, _ = setup
+  cfg = config.make_config(f"{follower}_base", "smoke")
+  agents = train.make_agents(cfg, len(ds.vocab), ds.feature_dim)
+  params = agents.follower.init(jax.random.key(0))
+  b = ds.splits["train"].take(np.arange(4))
+  X = b["tokens"]
+  run = lambda loop: rollout.follow(agents.follower, params, world, b, X, X != PAD,
+                                    jax.random.key(3), mode, 6, python_loop=loop)
+  scanned, looped = jax.jit(lambda: run(False))(), run(True)
+  for x, y in zip(jax.tree.leaves(scanned), jax.tree.leaves(looped)):
+    np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-5)
+  assert scanned.logp.shape == (6, 4) and scanned.nodes.shape == (7, 4)
+
+
+def test_teacher_rollout_follows_the_path(setup):
+  ds, world, _ = setup
+  cfg = config.make_config("sf_base", "smoke")
+  agents = train.make_agents(cfg, len(ds.vocab), ds.feature_dim)
+  params = agents.follower.init(jax.random.key(0))
+  b = ds.splits["train"].take(np.arange(6))
+  ro = jax.jit(lambda: rollout.follow(agents.follower, params, world, b, b["tokens"],
+                                      b["tokens"] != PAD, jax.random.key(0), "teacher", 7))()
+  nodes = np.asarray(ro.nodes.T)
+  for i in range(6):
+    L = b["path_len"][i]
+    np.testing.assert_array_equal(nodes[i, :L], b["path"][i, :L])
+    assert np.asarray(ro.mask.T)[i].sum() == L  # L - 1 moves and the STOP
+
+
+def test_compact_path_drops_turns():
+  nodes = jnp.array([[3, 3, 5, 5, 5, 2, 2], [1, 1, 1, 1, 1, 1, 1]])
+  valid = jnp.array([[1, 1, 1, 1, 1, 1, 0], [1, 1, 0, 0, 0, 0, 0]], bool)
+  out, length = rollout.compact_path(nodes, valid)
+  assert list(length) == [3, 1]
+  assert list(out[0, :3]) == [3, 5, 2] and list(out[1, :1]) == [1]
+
+
+def test_routes_batch_mixed_lengths(setup):
+  ds, world, _ = setup
+  b = ds.splits["train"].take(np.arange(5))
+  route = jax.jit(rollout.route_of_batch)(world, b)
+  K = world.graphs.num_slots
+  for i in range(5):
+    L = b["path_len"][i]
+    assert route.mask[i].sum() == L and route.action[i, L - 1] == K
+    assert (route.action[i, :L - 1] < K).all()
+    assert float(jnp.abs(route.act[i, L - 1]).sum()) == 0.0  # STOP feature is zero
+
+
+# --- score-function estimators ------------------------------------------------------------------
+
+def test_cycle_estimators_match_exact_gradient():
+  """Toy: a sampler over 5 'instructions' p_θ, a scorer table log q_φ(orig | x). The expected
+  gradients of the cycle term equal the gradients of the exact objective -Σ_x p_θ(x) log q_φ(x)."""
+  theta = jnp.array([0.3, -0.2, 0.5, 0.0, -0.7])
+  phi = jnp.array([0.1, 1.2, -0.4, 0.8, 0.0])
+  exact = lambda th, ph: -jnp.sum(jax.nn.softmax(th) * jax.nn.log_softmax(ph))
+  g_exact = jax.grad(exact, argnums=(0, 1))(theta, phi)
+  n = 200_000
+  xs = jax.random.categorical(jax.random.key(0), theta, shape=(n,))
+  b = jnp.sum(jax.nn.softmax(theta) * jax.nn.log_softmax(phi))  # any constant baseline
+
+  def mc(th, ph):
+    score = jax.nn.log_softmax(ph)[xs][:, None]  # one "token" each
+    sample = jax.nn.log_softmax(th)[xs][:, None]
+    ones = jnp.ones((n, 1), bool)
+    t = losses.batched_cycle_term(score, ones, sample, ones, b)
+    return jnp.mean(t.scorer + t.sampler)
+
+  g_mc = jax.grad(mc, argnums=(0, 1))(theta, phi)
+  np.testing.assert_allclose(g_mc[0], g_exact[0], atol=0.01)
+  np.testing.assert_allclose(g_mc[1], g_exact[1], atol=0.01)
+  # The baseline changes the variance, not the mean; without subtracting it the sampler's
+  # per-sample gradients are larger in spread.
+  assert not np.allclose(g_exact[0], 0)
+
+
+def test_a2c_returns_by_hand():
+  T, B = 3, 1
+  ro = rollout.Rollout(
+      action=jnp.zeros((T, B), jnp.int32), logp=jnp.zeros((T, B)), entropy=jnp.zeros((T, B)),
+      value=jnp.zeros((T, B)), reward=jnp.array([[1.0], [-1.0], [2.0]]),
+      mask=jnp.ones((T, B), bool), nodes=jnp.zeros((T + 1, B), jnp.int32),
+      views=jnp.zeros((T + 1, B), jnp.int32), valid=jnp.ones((T + 1, B), bool),
+      last_value=jnp.zeros((B,)),
+      final=sim.SimState(*(jnp.zeros((B,), jnp.int32),) * 4, stopped=jnp.ones((B,), bool),
+                         t=jnp.zeros((B,), jnp.int32)))
+  _, m = losses.a2c_loss(ro, gamma=0.9, critic_weight=0.5, entropy_weight=0.0)
+  returns = np.array([1 - 0.9 + 0.81 * 2, -1 + 0.9 * 2, 2.0])
+  np.testing.assert_allclose(m["rl_critic"], 0.5 * np.mean(returns ** 2), rtol=1e-6)
+
+
+# --- the train step -----------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def ccc_step(setup):
+  ds, world, unl = setup
+  cfg = config.make_config("sf_ccc", "smoke")
+  agents = train.make_agents(cfg, len(ds.vocab), ds.feature_dim)
+  return cfg, agents, train.make_train_step(cfg, agents)
+
+
+def test_train_step_traces_once_and_updates_everything(setup, ccc_step):
+  ds, world, unl = setup
+  cfg, agents, step = ccc_step
+  state = train.init_state(cfg, agents)
+  before = jax.tree.map(np.asarray, state.params)
+  for i in range(3):
+    lab, u = _batches(ds, unl, cfg, i)
+    state, m = step(world, state, lab, u)
+  assert step._cache_size() == 1
+  m = jax.device_get(m)
+  assert _finite(m) and int(state.step) == 3
+  for a in train.AGENTS:
+    assert m[f"gnorm_{a}"] > 0, a
+    moved = jax.tree.leaves(jax.tree.map(lambda x, y: np.abs(x - np.asarray(y)).max(), before[a],
+                                         state.params[a]))
+    assert max(moved) > 0, a
+  assert float(state.baselines["nf"][0]) == 3 and float(state.baselines["ns"][1]) == 3
+
+
+def _grads(cfg, ds, world, unl):
+  agents = train.make_agents(cfg, len(ds.vocab), ds.feature_dim)
+  state = train.init_state(cfg, agents)
+  lab, u = _batches(ds, unl, cfg, 0)
+  loss = train.make_loss(cfg, agents, cfg.method)
+  g = jax.jit(jax.grad(lambda p: loss(p, world, state.baselines, lab, u, jax.random.key(1))[0]))(
+      state.params)
+  return {a: float(max(np.abs(np.asarray(x)).max() for x in jax.tree.leaves(g[a])))
+          for a in train.AGENTS}
+
+
+def test_gradient_routing_creator_and_discriminator(setup):
+  ds, world, unl = setup
+  # No discriminator loss: d gets nothing (the creator's L_adv does not train d), the creator
+  # still learns from its losses and from the task and cycle terms on the counterfactual scenes.
+  g = _grads(config.make_config("sf_ccc", "smoke", w_disc=0.0), ds, world, unl)
+  assert g["discriminator"] == 0.0
+  assert g["creator"] > 0 and g["follower"] > 0 and g["speaker"] > 0
+
+
+def test_gradient_routing_counterfactual_task_losses_reach_creator(setup):
+  ds, world, unl = setup
+  cfg = config.make_config("sf_cf_ref", "smoke", w_l2=0.0, w_adv=0.0, w_disc=0.0)
+  g = _grads(cfg, ds, world, unl)
+  assert g["creator"] > 0  # only through the follower IL and speaker NLL on Ē
+  cfg = dataclasses.replace(cfg, w_cf_task=0.0)
+  assert _grads(cfg, ds, world, unl)["creator"] == 0.0
+
+
+def test_bt_speaker_is_frozen(setup):
+  ds, world, unl = setup
+  cfg = config.make_config("sf_bt", "smoke")
+  g = _grads(cfg, ds, world, unl)
+  assert g["speaker"] == 0.0 and g["follower"] > 0
+  assert g["creator"] == 0.0 and g["discriminator"] == 0.0
+
+
+# --- learning -----------------------------------------------------------------------------------
+
+def test_follower_and_speaker_learn_a_handful_of_episodes(setup):
+  ds, world, unl = setup
+  cfg = config.make_config("sf_base", "smoke", lr=3e-3)
+  agents = train.make_agents(cfg, len(ds.vocab), ds.feature_dim)
+  state = train.init_state(cfg, agents)
+  step = train.make_train_step(cfg, agents)
+  tr = ds.splits["train"]
+  lab = tr.take(np.arange(8))
+  u = unl.take(np.arange(cfg.s.unlabeled_batch))
+  from cccjax import evaluate
+  run = evaluate.make_follower_eval(agents.follower, 8)
+  sub = r2r.Episodes(**{f.name: (getattr(tr, f.name)[:8] if f.name not in ("has_goal",
+                                                                          "num_truncated")
+                                 else getattr(tr, f.name)) for f in dataclasses.fields(tr)})
+  first = None
+  for i in range(300):
+    state, m = step(world, state, lab, u)
+    if i == 0:
+      first = float(m["nll"])
+    if i % 50 == 49:
+      summary, _, _ = evaluate.evaluate_follower(run, state.params["follower"], world, sub, 8)
+      if summary["sr"] == 1.0 and float(m["nll"]) < 0.5 * first:
+        break
+  assert summary["sr"] == 1.0, summary
+  # Training-mode NLL (speaker dropout 0.6) from chance level (log |V| ~ 4.9) to under half of it.
+  assert float(m["nll"]) < 0.5 * first, (first, float(m["nll"]))
+
+
+# --- every preset ---------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("preset", sorted(config.PRESETS))
+def test_one_train_step_of_every_preset(setup, preset, request):
+  if preset not in config.TABLE1 and not request.config.getoption("--all-presets"):
+    pytest.skip("ablation presets compile for about a minute each: run with --all-presets")
+  ds, world, unl = setup
+  cfg = config.make_config(preset, "smoke")
+  agents = train.make_agents(cfg, len(ds.vocab), ds.feature_dim)
+  state = train.init_state(cfg, agents)
+  lab, u = _batches(ds, unl, cfg, 0)
+  state, m = train.make_train_step(cfg, agents)(world, state, lab, u)
+  m = jax.device_get(m)
+  assert _finite(m) and _finite(state.params)
+  uses_creator = cfg.method.counterfactual
+  assert (m["gnorm_creator"] > 0) == uses_creator
+  assert (m["gnorm_discriminator"] > 0) == (uses_creator and cfg.method.creator_adv)
+  assert (m["gnorm_speaker"] > 0) == (not cfg.method.bt)
