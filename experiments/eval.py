@@ -3,8 +3,12 @@
   python -m experiments.eval --agent {stop,shortest,random} --data_dir DIR --split SPLIT \
       --out TRAJ.json --metrics-out M.json [--seed S]
   python -m experiments.eval --score TRAJ.json --data_dir DIR --split SPLIT --metrics-out M.json
+  python -m experiments.eval --run RUN_DIR [--split SPLIT] [--checkpoint best|latest] \
+      [--out TRAJ.json] [--captions-out CAPTIONS.json] [--metrics-out M.json]
 
-The metrics file is one JSON object: ne, sr, osr, spl, tl, ndtw, sdtw, cls, n (rates as fractions).
+The metrics file is one JSON object: ne, sr, osr, spl, tl, ndtw, sdtw, cls, n (rates as fractions);
+with --run it also holds the speaker's scores under "speaker". --run rebuilds every agent from the
+run directory alone (its config.json and checkpoints) and evaluates them jitted.
 """
 
 from __future__ import annotations
@@ -35,7 +39,11 @@ def parse_args(argv):
   what = p.add_mutually_exclusive_group(required=True)
   what.add_argument("--agent", choices=baselines.AGENTS, help="a baseline agent to run")
   what.add_argument("--score", metavar="TRAJ.json", help="score an R2R trajectory file")
-  p.add_argument("--data_dir", required=True, help="directory in the R2R layout")
+  what.add_argument("--run", metavar="RUN_DIR", help="evaluate the agents of a training run")
+  p.add_argument("--data_dir", help="directory in the R2R layout (with --run: the run's own)")
+  p.add_argument("--features", help="with --run: override the run's feature store ('none' or a path)")
+  p.add_argument("--checkpoint", choices=("best", "latest"), default="best")
+  p.add_argument("--captions-out", dest="captions_out", help="speaker outputs, COCO-caption JSON")
   p.add_argument("--split", default="val_unseen")
   p.add_argument("--out", help="trajectory file to write (with --agent)")
   p.add_argument("--metrics-out", dest="metrics_out", help="metrics JSON to write")
@@ -55,12 +63,13 @@ def per_episode_metrics(ds: dataset_lib.Dataset, split: str, nodes, valid) -> di
       ds.arrays["dist"], e.scan, nodes, valid, e.start, e.goal, e.path, e.path_len))
 
 
-def write_metrics(path: str | None, summary: dict) -> None:
-  print(json.dumps({k: summary[k] for k in METRIC_KEYS}))
+def write_metrics(path: str | None, summary: dict, extra=()) -> None:
+  out = {k: summary[k] for k in METRIC_KEYS + tuple(extra)}
+  print(json.dumps(out))
   if path:
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     with open(path, "w") as f:
-      json.dump({k: summary[k] for k in METRIC_KEYS}, f, indent=1)
+      json.dump(out, f, indent=1)
 
 
 def run_agent(ds: dataset_lib.Dataset, split: str, agent: str, seed: int, out: str | None):
@@ -75,9 +84,63 @@ def run_agent(ds: dataset_lib.Dataset, split: str, agent: str, seed: int, out: s
   return metrics.summarize(per_episode_metrics(ds, split, walk.nodes, walk.valid))
 
 
+def evaluate_run(args) -> dict:
+  """Rebuilds the agents of a run directory and evaluates them on one split."""
+  from cccjax import checkpoint, config as config_lib, evaluate, train
+  path = os.path.join(args.run, "config.json")
+  if not os.path.exists(path):
+    raise UsageError(f"--run {args.run}: not a run directory (no config.json)")
+  with open(path) as f:
+    record = json.load(f)
+  cfg = config_lib.Config.from_json(record["config"])
+  root = args.data_dir or record["data"]["root"]
+  features = args.features or record["data"]["features"]
+  ds = dataset_lib.load_dataset(root, splits=["train", args.split], features=features,
+                                cache_dir=args.cache_dir)
+  if ds.feature_dim != record["feature_dim"]:
+    raise UsageError(f"features of dimension {ds.feature_dim}, but the run was trained with"
+                     f" {record['feature_dim']} (--features {features})")
+  agents = train.make_agents(cfg, len(ds.vocab), ds.feature_dim)
+  like = train.init_state(cfg, agents)
+  state = None
+  for name in ((args.checkpoint, "latest") if args.checkpoint == "best" else ("latest",)):
+    d = os.path.join(args.run, "ckpt_best" if name == "best" else "ckpt")
+    if os.path.isdir(d):
+      state = checkpoint.Checkpoints(d).restore(like)
+    if state is not None:
+      break
+  if state is None:
+    raise UsageError(f"--run {args.run}: no restorable checkpoint")
+  world = sim.make_world(ds.graphs(), ds.features)
+  eps = ds.splits[args.split]
+  s = cfg.s
+  summary, _, trajs = evaluate.evaluate_follower(
+      evaluate.make_follower_eval(agents.follower, s.horizon), state.params["follower"], world,
+      eps, s.eval_batch, ds.index)
+  if args.out:
+    metrics.write_trajectories(args.out, eps.instr_ids, trajs)
+  texts = evaluate.split_texts(os.path.join(root, "annotations", f"R2R_{args.split}.json"))
+  scores, hyps = evaluate.evaluate_speaker(
+      evaluate.make_speaker_eval(agents.speaker, s.max_decode), state.params["speaker"], world,
+      eps, ds.vocab, s.eval_batch, texts)
+  if args.captions_out:
+    with open(args.captions_out, "w") as f:
+      json.dump({p: [{"caption": h}] for p, h in sorted(hyps.items())}, f, indent=1)
+  print(f"{cfg.preset} step {int(state.step)} on {args.split}: speaker " +
+        ", ".join(f"{k} {v:.3f}" for k, v in scores.items() if v is not None))
+  summary["speaker"] = scores
+  return summary
+
+
 def main(argv=None) -> int:
   args = parse_args(argv)
   try:
+    if args.run:
+      summary = evaluate_run(args)
+      write_metrics(args.metrics_out, summary, extra=("speaker",))
+      return 0
+    if not args.data_dir:
+      raise UsageError("--data_dir is required with --agent and --score")
     if not os.path.isdir(args.data_dir):
       raise UsageError(f"--data_dir {args.data_dir}: directory not found")
     if args.score and not os.path.exists(args.score):
