@@ -23,6 +23,7 @@ from jax import lax
 
 from cccjax.constants import SUCCESS_RADIUS
 from cccjax.data.graphs import GraphError, GraphIndex
+from cccjax.data.jsonio import read_json
 from cccjax.data.r2r import Episodes
 
 # SPL's denominator floor (EnvDrop eval.py): a zero-length start == goal episode scores 0/0.01.
@@ -201,13 +202,7 @@ def _is_number(x: Any) -> bool:
 
 
 def _read_records(path: str) -> list:
-  if not os.path.exists(path):
-    raise MetricsError(f"{path}: trajectory file missing")
-  try:
-    with open(path, encoding="utf-8") as f:
-      records = json.load(f)
-  except (json.JSONDecodeError, UnicodeDecodeError) as e:
-    raise MetricsError(f"{path}: malformed or truncated JSON ({e})") from None
+  records = read_json(path, MetricsError, "trajectory file missing")
   if not isinstance(records, list):
     raise MetricsError(f"{path}: expected a JSON list of {{instr_id, trajectory}} records,"
                        f" got {type(records).__name__}")

@@ -42,6 +42,7 @@ def parse_args(argv):
   p.add_argument("--world_seed", type=int, default=0, help="seed of the synthetic world")
   p.add_argument("--workdir", help="run directory (default: runs/<preset>-<scale>-seed<seed>)")
   p.add_argument("--steps", type=int, help="training steps (default: the scale's)")
+  p.add_argument("--ckpt_every", type=int, help="steps between checkpoints (default: min(eval, 200))")
   p.add_argument("--cache_dir", default=DEFAULT_CACHE)
   p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
                  help="config overrides, e.g. --set lr=3e-4 w_cycle=0.5")
@@ -183,6 +184,7 @@ def batch_indices(seed: int, step: int, n: int, size: int, stream: int) -> np.nd
 
 def train(args, cfg, data: dict) -> dict:
   import jax
+  import jax.numpy as jnp
   from cccjax import checkpoint, evaluate, sim
   from cccjax import train as train_lib
   from cccjax.data import dataset as dataset_lib, r2r
@@ -225,7 +227,9 @@ def train(args, cfg, data: dict) -> dict:
   fol_eval = evaluate.make_follower_eval(agents.follower, cfg.s.horizon)
   s = cfg.s
   log_every = max(1, min(50, cfg.num_steps // 20))
-  ckpt_every = max(log_every, min(s.eval_every, 200))
+  ckpt_every = args.ckpt_every or max(log_every, min(s.eval_every, 200))
+  params_finite = jax.jit(lambda p: jnp.all(jnp.stack(
+      [jnp.isfinite(x).all() for x in jax.tree.leaves(p)])))
 
   def run_eval(st, step):
     row = dict(step=step, kind="eval")
@@ -238,26 +242,32 @@ def train(args, cfg, data: dict) -> dict:
   from tqdm import tqdm
   bar = tqdm(total=cfg.num_steps, initial=start, disable=not args.progress, dynamic_ncols=True,
              desc=cfg.preset, file=sys.stdout)
-  t0, compiled_at = time.time(), None
+  compiled_at = None
+  last_good = latest.steps()[-1] if latest.steps() else 0
   for i in range(start, cfg.num_steps):
+    t0 = time.time()
     lab = train_eps.take(batch_indices(cfg.seed, i, len(train_eps), cfg.batch_size, 0))
     unl = unlabeled.take(batch_indices(cfg.seed, i, len(unlabeled), s.unlabeled_batch, 1))
     state, m = step_fn(world, state, lab, unl, i)
+    if compiled_at is None:
+      jax.block_until_ready(state)
+      compiled_at = time.time() - t0  # the first step of this process includes the compile
     done = i + 1
     bar.update(1)
-    if done % log_every == 0 or done == cfg.num_steps or compiled_at is None:
+    log_now = done % log_every == 0 or done == cfg.num_steps
+    ckpt_now = done % ckpt_every == 0 or done == cfg.num_steps
+    if log_now or ckpt_now:
       m = _floats(jax.device_get(m))
-      if not math.isfinite(m["loss"]):
-        bad = {k: v for k, v in m.items() if v is not None and not math.isfinite(v)}
+      if not math.isfinite(m["loss"]) or (ckpt_now and not bool(params_finite(state.params))):
+        bad = sorted(k for k, v in m.items() if v is not None and not math.isfinite(v)) or [
+            "parameters"]
         raise FloatingPointError(
-            f"non-finite loss at step {done} (non-finite terms: {sorted(bad)}); the last good"
-            f" checkpoint is step {latest.steps()[-1] if latest.steps() else 0} in {workdir}/ckpt")
-      if compiled_at is None:
-        compiled_at = time.time() - t0
-        m["compile_s"] = compiled_at
-      log.write(dict(step=done, kind="train", **m))
-      bar.set_postfix(loss=f"{m['loss']:.2f}", il=f"{m['il']:.2f}",
-                      nll=f"{m.get('nll', float('nan')):.2f}")
+            f"non-finite loss at step {done} (non-finite terms: {bad}); the last good checkpoint"
+            f" (step {last_good}) is intact in {os.path.join(workdir, 'ckpt')}")
+      if log_now:
+        log.write(dict(step=done, kind="train", **m))
+        bar.set_postfix(loss=f"{m['loss']:.2f}", il=f"{m['il']:.2f}",
+                        nll=f"{m.get('nll', float('nan')):.2f}")
     if done % s.eval_every == 0 or done == cfg.num_steps:
       row = run_eval(state, done)
       log.write(row)
@@ -266,8 +276,9 @@ def train(args, cfg, data: dict) -> dict:
       if sr > best_sr:
         best_sr = sr
         best.save(state, done)
-    if done % ckpt_every == 0 or done == cfg.num_steps:
+    if ckpt_now:
       latest.save(state, done)
+      last_good = done
   bar.close()
   results = final_results(cfg, ds, world, agents, state, data, args)
   with open(os.path.join(workdir, "results.json"), "w") as f:

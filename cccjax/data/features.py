@@ -20,6 +20,7 @@ from typing import Iterable, Mapping, Sequence
 import numpy as np
 
 from cccjax.constants import NUM_VIEWS
+from cccjax.data.jsonio import read_json
 
 FORMAT = "cccjax-features"
 VERSION = 1
@@ -62,11 +63,7 @@ def open_store(path: str) -> FeatureStore:
   for p in (index_path, array_path):
     if not os.path.exists(p):
       raise FeatureStoreError(f"{path}: not a feature store ({os.path.basename(p)} missing)")
-  try:
-    with open(index_path) as f:
-      index = json.load(f)
-  except json.JSONDecodeError as e:
-    raise FeatureStoreError(f"{index_path}: malformed JSON ({e})") from None
+  index = read_json(index_path, FeatureStoreError, "missing")
   if index.get("format") != FORMAT or index.get("version") != VERSION:
     raise FeatureStoreError(
         f"{index_path}: field 'format'/'version' is {index.get('format')!r}/{index.get('version')!r},"

@@ -19,6 +19,7 @@ import numpy as np
 from flax import struct
 
 from cccjax.constants import HALF_HFOV, NUM_HEADINGS, VIEW_STEP
+from cccjax.data.jsonio import read_json
 
 CACHE_VERSION = 1
 
@@ -90,13 +91,7 @@ def _fail(path, record, field, why):
 def load_connectivity(path: str) -> ScanGraph:
   """Parses one `<scan>_connectivity.json`, validating every field it uses."""
   scan = os.path.basename(path).replace("_connectivity.json", "")
-  if not os.path.exists(path):
-    raise GraphError(f"{path}: no navigation graph for scan {scan!r} (file missing)")
-  try:
-    with open(path) as f:
-      records = json.load(f)
-  except json.JSONDecodeError as e:
-    raise GraphError(f"{path}: malformed or truncated JSON ({e})") from None
+  records = read_json(path, GraphError, f"no navigation graph for scan {scan!r} (file missing)")
   if not isinstance(records, list) or not records:
     raise GraphError(f"{path}: expected a non-empty JSON list of viewpoint records")
   n_all = len(records)

@@ -8,7 +8,6 @@ shortest paths in the current graphs).
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import warnings
@@ -18,6 +17,7 @@ import numpy as np
 
 from cccjax.constants import MAX_INSTR_LEN, PAD
 from cccjax.data.graphs import GraphError, GraphIndex
+from cccjax.data.jsonio import read_json
 from cccjax.data.vocab import Vocab, split_sentence
 
 SPLITS = ("train", "val_seen", "val_unseen", "test")
@@ -57,13 +57,7 @@ def _fail(path, record, field, why):
 
 
 def read_split(path: str) -> list[dict]:
-  if not os.path.exists(path):
-    raise EpisodeError(f"{path}: split file missing")
-  try:
-    with open(path) as f:
-      items = json.load(f)
-  except json.JSONDecodeError as e:
-    raise EpisodeError(f"{path}: malformed or truncated JSON ({e})") from None
+  items = read_json(path, EpisodeError, "split file missing")
   if not isinstance(items, list):
     raise EpisodeError(f"{path}: expected a JSON list of path records")
   return items

@@ -105,6 +105,11 @@ class _FollowerBase(nn.Module):
   def view_dim(self) -> int:
     return self.feat_dim + ANGLE_FEAT_DIM
 
+  def encode(self, tokens: jax.Array, tok_mask: jax.Array, train: bool = False):
+    # tokens: (B, L) int32; tok_mask: (B, L) bool -> ctx (B, L, H), ctx_mask (B, L), state
+    ctx, state = self.text(tokens, tok_mask, not train)
+    return ctx, tok_mask, self._start(ctx, state)
+
   def _start(self, ctx: jax.Array, state: LSTMState) -> FollowerState:
     return FollowerState(state, jnp.zeros((ctx.shape[0], self.view_dim), jnp.float32))
 
@@ -123,11 +128,6 @@ class EnvDropFollower(_FollowerBase):
     self.text_att = SoftDotAttention(tilde=True)
     self.cand_att = SoftDotAttention()
     self.critic = Critic(c.hidden, c.dropout)
-
-  def encode(self, tokens: jax.Array, tok_mask: jax.Array, train: bool = False):
-    # tokens: (B, L) int32; tok_mask: (B, L) bool -> ctx (B, L, H), ctx_mask (B, L), state
-    ctx, state = self.text(tokens, tok_mask, not train)
-    return ctx, tok_mask, self._start(ctx, state)
 
   def step(self, state: FollowerState, obs: Any, ctx: jax.Array, ctx_mask: jax.Array,
            train: bool = False, env_mask: jax.Array | None = None):
@@ -166,11 +166,6 @@ class SpeakerFollowerFollower(_FollowerBase):
     # Choice (paper silent): SF has no critic; an EnvDrop-style one on h1 serves A2C presets.
     self.critic = Critic(c.hidden, c.dropout)
 
-  def encode(self, tokens: jax.Array, tok_mask: jax.Array, train: bool = False):
-    # tokens: (B, L) int32; tok_mask: (B, L) bool -> ctx (B, L, H), ctx_mask (B, L), state
-    ctx, state = self.text(tokens, tok_mask, not train)
-    return ctx, tok_mask, self._start(ctx, state)
-
   def step(self, state: FollowerState, obs: Any, ctx: jax.Array, ctx_mask: jax.Array,
            train: bool = False, env_mask: jax.Array | None = None):
     det = not train
@@ -201,11 +196,6 @@ class Seq2SeqFollower(_FollowerBase):
     self.text_att = SoftDotAttention(tilde=True)
     self.out = nn.Dense(NUM_LOW_ACTIONS)
     self.critic = Critic(c.hidden, c.dropout)
-
-  def encode(self, tokens: jax.Array, tok_mask: jax.Array, train: bool = False):
-    # tokens: (B, L) int32; tok_mask: (B, L) bool -> ctx (B, L, H), ctx_mask (B, L), state
-    ctx, state = self.text(tokens, tok_mask, not train)
-    return ctx, tok_mask, self._start(ctx, state)
 
   def step(self, state: FollowerState, obs: Any, ctx: jax.Array, ctx_mask: jax.Array,
            train: bool = False, env_mask: jax.Array | None = None):

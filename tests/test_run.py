@@ -1,0 +1,146 @@
+"""experiments.run and experiments.eval end to end at the smoke scale: resume after SIGKILL is
+bitwise identical, bad input exits 2 without overwriting, a run directory rebuilds its agents."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from experiments import eval as eval_cli
+from experiments import run as run_cli
+
+REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+STEPS = 8  # smoke: checkpoints every 3 steps and at the end, evaluations every 3
+
+
+def _cmd(workdir, world_dir, cache_dir, *extra):
+  return [sys.executable, "-m", "experiments.run", "--preset", "sf_ccc", "--scale", "smoke",
+          "--steps", str(STEPS), "--workdir", str(workdir), "--data_dir", world_dir,
+          "--cache_dir", str(cache_dir), "--no-progress", *extra]
+
+
+def _run(cmd, **kw):
+  return subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=900, **kw)
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tiny_world_dir, tmp_path_factory):
+  base = tmp_path_factory.mktemp("run")
+  out = _run(_cmd(base / "a", tiny_world_dir, base / "cache"))
+  assert out.returncode == 0, out.stderr[-3000:]
+  return base / "a", base
+
+
+def test_resume_after_sigkill_is_bitwise_identical(uninterrupted, tiny_world_dir):
+  ref, base = uninterrupted
+  workdir = base / "b"
+  proc = subprocess.Popen(_cmd(workdir, tiny_world_dir, base / "cache"), cwd=REPO,
+                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+  ckpt = workdir / "ckpt"
+  deadline = time.time() + 600
+  while time.time() < deadline and proc.poll() is None:
+    if ckpt.is_dir() and any(p.name.isdigit() for p in ckpt.iterdir()):
+      break
+    time.sleep(0.05)
+  assert proc.poll() is None, "the run ended before it could be killed"
+  proc.send_signal(signal.SIGKILL)
+  proc.wait()
+  steps_at_kill = sorted(int(p.name) for p in ckpt.iterdir() if p.name.isdigit())
+  assert steps_at_kill and steps_at_kill[-1] < STEPS
+  out = _run(_cmd(workdir, tiny_world_dir, base / "cache"))
+  assert out.returncode == 0, out.stderr[-3000:]
+  assert "resuming" in out.stdout
+  assert (workdir / "metrics.jsonl").read_text() == (ref / "metrics.jsonl").read_text()
+  assert (workdir / "results.json").read_text() == (ref / "results.json").read_text()
+  import jax
+  from cccjax import checkpoint, config, train
+  from cccjax.data import dataset
+  ds = dataset.load_dataset(tiny_world_dir, splits=["train"])
+  cfg = config.make_config("sf_ccc", "smoke", steps=STEPS)
+  like = train.init_state(cfg, train.make_agents(cfg, len(ds.vocab), ds.feature_dim))
+  a = checkpoint.Checkpoints(str(ref / "ckpt")).restore(like)
+  b = checkpoint.Checkpoints(str(workdir / "ckpt")).restore(like)
+  assert int(a.step) == int(b.step) == STEPS
+  for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params)):
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_eval_rebuilds_agents_from_the_run_directory(uninterrupted, tmp_path, capsys):
+  ref, base = uninterrupted
+  traj, caps, met = tmp_path / "traj.json", tmp_path / "caps.json", tmp_path / "m.json"
+  rc = eval_cli.main(["--run", str(ref), "--split", "val_unseen", "--checkpoint", "latest",
+                      "--out", str(traj), "--captions-out", str(caps), "--metrics-out", str(met),
+                      "--cache_dir", str(base / "cache")])
+  assert rc == 0
+  m = json.loads(met.read_text())
+  results = json.loads((ref / "results.json").read_text())
+  # The final state is the latest checkpoint: the same follower numbers as the run's table.
+  assert m["sr"] == pytest.approx(results["splits"]["val_unseen"]["follower"]["sr"])
+  assert m["speaker"]["bleu4"] == pytest.approx(results["splits"]["val_unseen"]["speaker"]["bleu4"])
+  trajs = json.loads(traj.read_text())
+  assert len(trajs) == m["n"] and {"instr_id", "trajectory"} <= set(trajs[0])
+  caps = json.loads(caps.read_text())
+  assert all(isinstance(v, list) and "caption" in v[0] for v in caps.values())
+  # The trajectory file scores to the same metrics through the external-scoring path.
+  data_dir = json.loads((ref / "config.json").read_text())["data"]["root"]
+  assert eval_cli.main(["--score", str(traj), "--data_dir", data_dir, "--split", "val_unseen",
+                        "--metrics-out", str(tmp_path / "m2.json"),
+                        "--cache_dir", str(base / "cache")]) == 0
+  m2 = json.loads((tmp_path / "m2.json").read_text())
+  for k in ("sr", "spl", "ne", "ndtw", "cls"):
+    assert m2[k] == pytest.approx(m[k], rel=1e-5)
+
+
+def test_run_directory_of_another_preset_is_refused(uninterrupted, tiny_world_dir, capsys):
+  ref, base = uninterrupted
+  before = (ref / "metrics.jsonl").read_text()
+  rc = run_cli.main(["--preset", "sf_base", "--scale", "smoke", "--steps", str(STEPS),
+                     "--workdir", str(ref), "--data_dir", tiny_world_dir,
+                     "--cache_dir", str(base / "cache"), "--no-progress"])
+  assert rc == 2
+  assert "a run with a different config" in capsys.readouterr().err
+  assert (ref / "metrics.jsonl").read_text() == before
+
+
+def test_features_of_another_dimension_are_refused(uninterrupted, tmp_path, capsys):
+  ref, base = uninterrupted
+  rc = eval_cli.main(["--run", str(ref), "--features", "none", "--cache_dir",
+                      str(base / "cache")])
+  assert rc == 2 and "features of dimension 0" in capsys.readouterr().err
+
+
+def test_bad_command_lines_exit_2(tmp_path, capsys):
+  assert run_cli.main(["--preset", "nope"]) == 2
+  err = capsys.readouterr().err
+  assert "unknown preset 'nope'" in err and "sf_ccc" in err and "rcm_bt" in err
+  assert run_cli.main(["--data", "r2r", "--data_dir", str(tmp_path / "missing")]) == 2
+  assert "directory not found" in capsys.readouterr().err
+  assert run_cli.main(["--set", "bogus=1"]) == 2
+  assert "FIELD one of" in capsys.readouterr().err
+  assert run_cli.main(["--list"]) == 0
+  listing = capsys.readouterr().out
+  assert "Table 4" in listing and "Supp. Table 5" in listing and len(listing.splitlines()) == 17
+
+
+def test_non_finite_loss_stops_with_the_last_checkpoint_intact(tiny_world_dir, tmp_path):
+  # A learning rate of 1e30: the first update leaves huge but finite parameters (checkpointed),
+  # the next forward pass overflows.
+  out = _run(_cmd(tmp_path / "w", tiny_world_dir, tmp_path / "cache", "--set", "lr=1e30",
+                  "--ckpt_every", "1"))
+  assert out.returncode == 3, out.stderr[-2000:]
+  assert "non-finite loss at step" in out.stderr and "is intact" in out.stderr
+  import jax
+  from cccjax import checkpoint, config, train
+  from cccjax.data import dataset
+  ds = dataset.load_dataset(tiny_world_dir, splits=["train"])
+  cfg = config.make_config("sf_ccc", "smoke", steps=STEPS, lr=1e30)
+  like = train.init_state(cfg, train.make_agents(cfg, len(ds.vocab), ds.feature_dim))
+  saved = checkpoint.Checkpoints(str(tmp_path / "w" / "ckpt"))
+  assert saved.steps(), "no checkpoint was written before the failure"
+  good = saved.restore(like)
+  assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(good.params))
