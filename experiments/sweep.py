@@ -1,0 +1,121 @@
+"""Seeds and presets in one table: `python -m experiments.sweep --preset sf_ccc --seeds 0 1 2`.
+
+Each (preset, seed) is an ordinary run directory under --out (so an interrupted sweep resumes
+run by run, and a finished run is not trained again). The sweep writes `sweep.csv` (one row per
+run) and `sweep.md` (mean ± std per preset and metric). `--check-repeat` trains the first
+(preset, seed) a second time in a fresh directory and fails unless every metric is identical.
+`--presets table4` (or a list) runs a paper table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import shutil
+import sys
+
+import numpy as np
+
+from experiments import run as run_cli
+
+FOLLOWER = ("sr", "spl", "ne", "osr", "tl", "ndtw")
+SPEAKER = ("bleu1", "bleu4", "cider", "meteor", "rouge_l")
+
+
+def parse_args(argv):
+  p = argparse.ArgumentParser(prog="python -m experiments.sweep", description=__doc__)
+  p.add_argument("--preset", default="sf_ccc")
+  p.add_argument("--presets", nargs="*", help="several presets, or 'table1' / 'table4'")
+  p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+  p.add_argument("--scale", default="cpu")
+  p.add_argument("--steps", type=int)
+  p.add_argument("--split", default="val_unseen")
+  p.add_argument("--out", default=os.path.join("runs", "sweep"))
+  p.add_argument("--check-repeat", dest="check_repeat", action="store_true")
+  p.add_argument("--data_dir")
+  p.add_argument("--cache_dir", default=run_cli.DEFAULT_CACHE)
+  return p.parse_args(argv)
+
+
+def presets_of(args) -> list[str]:
+  from cccjax import config
+  if not args.presets:
+    return [args.preset]
+  named = {"table1": list(config.TABLE1), "table4": list(config.TABLE4)}
+  out = []
+  for p in args.presets:
+    out += named.get(p, [p])
+  return out
+
+
+def train_one(args, preset: str, seed: int, workdir: str) -> dict:
+  path = os.path.join(workdir, "results.json")
+  if not os.path.exists(path):
+    argv = ["--preset", preset, "--seed", str(seed), "--scale", args.scale, "--workdir", workdir,
+            "--cache_dir", args.cache_dir, "--no-progress"]
+    if args.steps:
+      argv += ["--steps", str(args.steps)]
+    if args.data_dir:
+      argv += ["--data_dir", args.data_dir]
+    rc = run_cli.main(argv)
+    if rc != 0:
+      raise SystemExit(rc)
+  with open(path) as f:
+    return json.load(f)
+
+
+def row_of(results: dict, split: str) -> dict:
+  r = results["splits"][split]
+  return {**{k: r["follower"][k] for k in FOLLOWER},
+          **{f"speaker_{k}": r["speaker"][k] for k in SPEAKER}}
+
+
+def summary_table(rows: list[dict], split: str) -> str:
+  keys = list(FOLLOWER) + [f"speaker_{k}" for k in SPEAKER]
+  lines = [f"{split}, mean ± std over seeds", "",
+           "| preset | seeds | " + " | ".join(keys) + " |", "|---" * (len(keys) + 2) + "|"]
+  for preset in dict.fromkeys(r["preset"] for r in rows):
+    sel = [r for r in rows if r["preset"] == preset]
+    cells = []
+    for k in keys:
+      v = np.array([r[k] for r in sel], float)
+      cells.append(f"{v.mean():.3f} ± {v.std():.3f}")
+    lines.append(f"| {preset} | {len(sel)} | " + " | ".join(cells) + " |")
+  return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+  args = parse_args(argv)
+  os.makedirs(args.out, exist_ok=True)
+  rows = []
+  for preset in presets_of(args):
+    for seed in args.seeds:
+      res = train_one(args, preset, seed, os.path.join(args.out, f"{preset}-seed{seed}"))
+      rows.append(dict(preset=preset, seed=seed, **row_of(res, args.split)))
+  with open(os.path.join(args.out, "sweep.csv"), "w", newline="") as f:
+    w = csv.DictWriter(f, fieldnames=list(rows[0]))
+    w.writeheader()
+    w.writerows(rows)
+  table = summary_table(rows, args.split)
+  if args.check_repeat:
+    preset, seed = rows[0]["preset"], rows[0]["seed"]
+    again_dir = os.path.join(args.out, f"{preset}-seed{seed}-repeat")
+    shutil.rmtree(again_dir, ignore_errors=True)
+    again = row_of(train_one(args, preset, seed, again_dir), args.split)
+    same = all(again[k] == rows[0][k] for k in again)
+    table += (f"\n\nReproducibility: {preset} seed {seed} trained twice gives "
+              f"{'identical' if same else 'DIFFERENT'} metrics.")
+    if not same:
+      print(table)
+      print("error: the same seed gave different metrics", file=sys.stderr)
+      return 1
+  with open(os.path.join(args.out, "sweep.md"), "w") as f:
+    f.write(table + "\n")
+  print(table)
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

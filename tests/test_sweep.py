@@ -1,0 +1,20 @@
+"""The sweep: one table over seeds, and the same seed twice gives identical metrics."""
+
+import csv
+
+from experiments import sweep
+
+
+def test_sweep_over_seeds_with_repeat_check(tiny_world_dir, tmp_path, capsys):
+  out = tmp_path / "sweep"
+  rc = sweep.main(["--preset", "sf_base", "--seeds", "0", "1", "--scale", "smoke", "--steps", "4",
+                   "--out", str(out), "--data_dir", tiny_world_dir, "--check-repeat",
+                   "--cache_dir", str(tmp_path / "cache")])
+  assert rc == 0
+  rows = list(csv.DictReader(open(out / "sweep.csv")))
+  assert [r["seed"] for r in rows] == ["0", "1"] and {r["preset"] for r in rows} == {"sf_base"}
+  table = (out / "sweep.md").read_text()
+  assert "| sf_base | 2 |" in table and " ± " in table
+  assert "trained twice gives identical metrics" in table
+  # Different seeds are different runs.
+  assert rows[0] != rows[1]
