@@ -129,3 +129,49 @@ def most_frequent_instruction(texts: dict[str, list[str]]) -> str:
   from cccjax.data.vocab import split_sentence
   counts = collections.Counter(" ".join(split_sentence(t)) for ts in texts.values() for t in ts)
   return counts.most_common(1)[0][0]
+
+
+# ---------------------------------------------------------------------------------------------
+# Creator
+
+
+def make_creator_eval(creator, use_reference: bool) -> Callable:
+  """(params, world, batch, key) -> (λ (B, T, 36), route mask (B, T)); the reference scene of
+  each episode is another episode's route at the same step (a fixed permutation per key)."""
+
+  @jax.jit
+  def run(params, world: sim.World, batch: dict, key):
+    route = rollout.route_of_batch(world, batch)
+    B = route.mask.shape[0]
+    ref = route.pano[jax.random.permutation(key, B)] if use_reference else None
+    tokens = batch["tokens"]
+    _, lam = creator.create(params, route.pano, route.act, route.mask, ref, tokens,
+                            tokens != PAD)
+    return lam, route.mask
+
+  return run
+
+
+def keep_scores(lam: np.ndarray, mask: np.ndarray, truth: list[list[list[int]]]) -> dict:
+  """How λ keeps the views that show a named landmark (truth: per episode, per step, views)
+  and replaces the rest: mean λ on each group and the AUC of λ as a landmark detector."""
+  pos, neg = [], []
+  for b in range(lam.shape[0]):
+    for t in range(int(mask[b].sum())):
+      views = set(truth[b][t]) if t < len(truth[b]) else set()
+      for v in range(lam.shape[2]):
+        (pos if v in views else neg).append(float(lam[b, t, v]))
+  pos, neg = np.array(pos), np.array(neg)
+  if len(pos) == 0 or len(neg) == 0:
+    return dict(keep_landmark=None, keep_other=None, auc=None, n_landmark_views=len(pos))
+  # AUC = P(λ of a landmark view > λ of another view), ties counted half.
+  order = np.argsort(np.concatenate([pos, neg]), kind="stable")
+  ranks = np.empty(len(order))
+  ranks[order] = np.arange(1, len(order) + 1)
+  allv = np.concatenate([pos, neg])
+  for v in np.unique(allv):  # average ranks of ties
+    tie = allv == v
+    ranks[tie] = ranks[tie].mean()
+  auc = (ranks[:len(pos)].sum() - len(pos) * (len(pos) + 1) / 2) / (len(pos) * len(neg))
+  return dict(keep_landmark=float(pos.mean()), keep_other=float(neg.mean()), auc=float(auc),
+              n_landmark_views=int(len(pos)))

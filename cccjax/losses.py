@@ -95,6 +95,8 @@ def creator_adv(d_cf):
   return jnp.log(1.0 - d_cf + _EPS)
 
 
-def discriminator_loss(d_cf, d_real):
-  """The discriminator minimises d(V̄, X, A) - d(V, X, A) (paper §3.2)."""
-  return jnp.mean(d_cf - d_real)
+def discriminator_loss(logit_cf, logit_real):
+  """The discriminator learns d(V, X, A) > d(V̄, X, A) (paper: minimise d(V̄) - d(V)). Choice: the
+  logistic (BCE) form of that ordering, real -> 1 and counterfactual -> 0, because the raw
+  difference of sigmoids saturated at the cpu scale (d -> 0 for both within a few hundred steps)."""
+  return jnp.mean(jax.nn.softplus(logit_cf) + jax.nn.softplus(-logit_real))

@@ -181,12 +181,12 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
         creator_loss += cfg.w_l2 * aux["creator_l2"]
       if method.creator_adv:
         cf_act = cre.rebuild_action(cf_pano, route.act, route.act_view)
-        d = lambda p, v, a: dis(p, v, a, route.mask, X, Xm, k(12), True)
+        d = lambda p, v, a: dis.logits(p, v, a, route.mask, X, Xm, k(12), True)
         sg = jax.lax.stop_gradient
         d_real = d(params["discriminator"], route.pano, route.act)
         d_cf = d(params["discriminator"], sg(cf_pano), sg(cf_act))  # d's loss: not the creator's
-        d_fool = d(sg(params["discriminator"]), cf_pano, cf_act)  # creator's loss: not d's
-        aux.update(d_real=d_real.mean(), d_cf=d_cf.mean())
+        d_fool = jax.nn.sigmoid(d(sg(params["discriminator"]), cf_pano, cf_act))  # not d's
+        aux.update(d_real=jax.nn.sigmoid(d_real).mean(), d_cf=jax.nn.sigmoid(d_cf).mean())
         aux["disc"] = losses.discriminator_loss(d_cf, d_real)
         aux["creator_adv"] = losses.creator_adv(d_fool).mean()
         creator_loss += cfg.w_adv * aux["creator_adv"]

@@ -37,3 +37,56 @@ def learning_curves(rows, path: str, title: str) -> None:
   os.makedirs(os.path.dirname(path), exist_ok=True)
   fig.savefig(path, dpi=100)
   plt.close(fig)
+
+
+def trajectory(pos, nbr, nbr_mask, gt_nodes, agent_nodes, human: str, generated: str, path: str,
+               title: str) -> None:
+  """Top-down graph of one house: ground-truth path vs follower path, human vs generated text.
+
+  pos: (n, 3) viewpoint positions; nbr, nbr_mask: (n, K) adjacency; *_nodes: node sequences.
+  """
+  import textwrap
+  fig, ax = plt.subplots(figsize=(7, 7.5))
+  for i in range(len(pos)):
+    for j, ok in zip(nbr[i], nbr_mask[i]):
+      if ok and j > i:
+        ax.plot(*zip(pos[i, :2], pos[j, :2]), color="0.85", lw=0.8, zorder=1)
+  ax.scatter(pos[:, 0], pos[:, 1], s=10, c="0.6", zorder=2)
+  for nodes, colour, label, width in ((gt_nodes, "tab:green", "ground truth", 4),
+                                      (agent_nodes, "tab:red", "follower", 2)):
+    xy = pos[list(nodes), :2]
+    ax.plot(xy[:, 0], xy[:, 1], color=colour, lw=width, alpha=0.8, label=label, zorder=3)
+  ax.scatter(*pos[gt_nodes[0], :2], s=120, facecolors="none", edgecolors="k", lw=2, zorder=4,
+             label="start")
+  ax.scatter(*pos[gt_nodes[-1], :2], s=180, marker="*", c="gold", edgecolors="k", zorder=4,
+             label="goal")
+  ax.set_aspect("equal")
+  ax.legend(loc="upper right", fontsize=8)
+  ax.set_title(title)
+  wrap = lambda s: "\n".join(textwrap.wrap(s, 95))
+  fig.text(0.02, 0.01, f"human: {wrap(human)}\nspeaker: {wrap(generated)}", fontsize=8,
+           va="bottom")
+  fig.subplots_adjust(bottom=0.2)
+  os.makedirs(os.path.dirname(path), exist_ok=True)
+  fig.savefig(path, dpi=100)
+  plt.close(fig)
+
+
+def keep_weights(lam, truth, path: str, title: str) -> None:
+  """The creator's λ per view (columns) along a path (rows); ground-truth landmark views boxed.
+
+  lam: (T, 36) keep weights of the valid steps; truth: list of view-index lists per step.
+  """
+  fig, ax = plt.subplots(figsize=(11, 1.2 + 0.45 * len(lam)))
+  im = ax.imshow(lam, vmin=0, vmax=1, cmap="viridis", aspect="auto")
+  for t, views in enumerate(truth[:len(lam)]):
+    for v in views:
+      ax.add_patch(plt.Rectangle((v - 0.5, t - 0.5), 1, 1, fill=False, ec="red", lw=2))
+  ax.set_xlabel("view (0-11 down, 12-23 level, 24-35 up); red: views showing a named landmark")
+  ax.set_ylabel("path step")
+  ax.set_title(title)
+  fig.colorbar(im, ax=ax, label="λ (1 = keep)")
+  fig.tight_layout()
+  os.makedirs(os.path.dirname(path), exist_ok=True)
+  fig.savefig(path, dpi=100)
+  plt.close(fig)

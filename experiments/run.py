@@ -280,7 +280,7 @@ def train(args, cfg, data: dict) -> dict:
       latest.save(state, done)
       last_good = done
   bar.close()
-  results = final_results(cfg, ds, world, agents, state, data, args)
+  results = final_results(cfg, ds, world, agents, state, data, args, workdir)
   with open(os.path.join(workdir, "results.json"), "w") as f:
     json.dump(results, f, indent=1, sort_keys=True)
   table = results_table(results)
@@ -299,9 +299,11 @@ def train(args, cfg, data: dict) -> dict:
   return results
 
 
-def final_results(cfg, ds, world, agents, state, data, args) -> dict:
-  """Follower and speaker of the final state beside the random agent / trivial speaker."""
-  from cccjax import evaluate
+def final_results(cfg, ds, world, agents, state, data, args, workdir) -> dict:
+  """Follower and speaker of the final state beside the random agent / trivial speaker, plus
+  the creator's keep-weights against the synthetic world's landmark views, and plots."""
+  from cccjax import evaluate, text_metrics
+  from experiments import plots
   s = cfg.s
   fol_eval = evaluate.make_follower_eval(agents.follower, s.horizon)
   spk_eval = evaluate.make_speaker_eval(agents.speaker, s.max_decode)
@@ -311,15 +313,53 @@ def final_results(cfg, ds, world, agents, state, data, args) -> dict:
   for split in ("val_seen", "val_unseen"):
     eps = ds.splits[split]
     texts = evaluate.split_texts(os.path.join(data["root"], "annotations", f"R2R_{split}.json"))
-    fol, _, _ = evaluate.evaluate_follower(fol_eval, state.params["follower"], world, eps,
-                                           s.eval_batch)
+    fol, _, trajs = evaluate.evaluate_follower(fol_eval, state.params["follower"], world, eps,
+                                               s.eval_batch, ds.index)
     rnd = evaluate.evaluate_baseline(world, eps, "random", cfg.seed)
-    spk, _ = evaluate.evaluate_speaker(spk_eval, state.params["speaker"], world, eps, ds.vocab,
-                                       s.eval_batch, texts)
-    from cccjax import text_metrics
+    spk, hyps = evaluate.evaluate_speaker(spk_eval, state.params["speaker"], world, eps,
+                                          ds.vocab, s.eval_batch, texts)
     triv = text_metrics.caption_metrics(texts, {p: trivial for p in evaluate.path_groups(eps)})
     out[split] = dict(follower=fol, random=rnd, speaker=spk, trivial_speaker=triv)
-  return dict(preset=cfg.preset, scale=cfg.scale, seed=cfg.seed, steps=cfg.num_steps, splits=out)
+    # One episode as a picture: ground truth vs follower, human vs generated instruction.
+    e, sc = 0, int(eps.scan[0])
+    pid = eps.instr_ids[e].rsplit("_", 1)[0]
+    n = len(ds.index.viewpoints[sc])
+    agent_nodes = [ds.index.node_id(ds.index.scans[sc], v) for v, _, _ in trajs[e]]
+    plots.trajectory(ds.arrays["pos"][sc, :n], ds.arrays["nbr"][sc, :n],
+                     ds.arrays["nbr_mask"][sc, :n], list(eps.path[e, :eps.path_len[e]]),
+                     agent_nodes, texts[pid][0], hyps[pid],
+                     os.path.join(workdir, "plots", f"trajectory_{split}.png"),
+                     f"{cfg.preset}: {split} {eps.instr_ids[e]} ({ds.index.scans[sc]})")
+  landmarks = os.path.join(data["root"], "landmarks.json")
+  creator = None
+  if cfg.method.counterfactual and os.path.exists(landmarks):
+    creator = creator_report(cfg, ds, world, agents, state, landmarks, workdir)
+  return dict(preset=cfg.preset, scale=cfg.scale, seed=cfg.seed, steps=cfg.num_steps, splits=out,
+              creator=creator)
+
+
+def creator_report(cfg, ds, world, agents, state, landmarks_path, workdir) -> dict:
+  """λ on val_unseen paths vs the views that show a landmark the instruction names."""
+  import jax
+  from cccjax import evaluate
+  from experiments import plots
+  with open(landmarks_path) as f:
+    truth = json.load(f)
+  eps = ds.splits["val_unseen"]
+  groups = evaluate.path_groups(eps)
+  pids = sorted(groups, key=int)[:cfg.s.eval_batch]
+  idx = np.array([groups[p][0] for p in pids])
+  run = evaluate.make_creator_eval(agents.creator, cfg.method.use_reference)
+  lam, mask = jax.device_get(run(state.params["creator"], world, eps.take(idx),
+                                 jax.random.key(cfg.seed)))
+  views = [truth[p]["views"] for p in pids]
+  scores = evaluate.keep_scores(lam, mask, views)
+  b = int(np.argmax([sum(map(len, v)) for v in views]))  # the path with most landmark views
+  plots.keep_weights(lam[b, :int(mask[b].sum())], views[b],
+                     os.path.join(workdir, "plots", "creator_keep_weights.png"),
+                     f"{cfg.preset}: creator λ along val_unseen path {pids[b]}"
+                     f" (AUC over {len(pids)} paths: {scores['auc'] or float('nan'):.3f})")
+  return scores
 
 
 def results_table(results: dict) -> str:
@@ -337,6 +377,10 @@ def results_table(results: dict) -> str:
       lines.append(f"| {split} | {name} | " + " | ".join(fmt(r[key][k]) for k in TEXT_KEYS) + " |")
   lines.append("")
   lines.append("SPICE: n/a (its Stanford CoreNLP models are a download that is not available here).")
+  c = results.get("creator")
+  if c and c["auc"] is not None:
+    lines.append(f"Creator on val_unseen paths: mean λ {c['keep_landmark']:.3f} on views that show a"
+                 f" named landmark, {c['keep_other']:.3f} on the others; AUC {c['auc']:.3f}.")
   return "\n".join(lines)
 
 
