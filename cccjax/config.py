@@ -111,6 +111,9 @@ class Config:
   # Choice: the RBG generator for every key. Dropout masks are drawn at every decoder step and
   # threefry's loops dominate CPU compile and run time (REFERENCE H); RBG is one XLA op.
   prng_impl: str = "rbg"
+  # "unrelated": every episode's instruction is replaced by another episode's of the same split
+  # (a grounding check: the follower must then fail).
+  instructions: str = "paired"
 
   @property
   def rl(self) -> bool:

@@ -176,6 +176,18 @@ def _floats(d: dict) -> dict:
   return {k: (float(np.mean(v)) if v is not None else None) for k, v in d.items()}
 
 
+def unrelated_instructions(ds, seed: int):
+  """Each episode gets another episode's instruction: one random cycle through the split, so no
+  episode keeps its own."""
+  splits = {}
+  for name, e in ds.splits.items():
+    order = np.random.default_rng([seed, 7]).permutation(len(e))
+    perm = np.empty_like(order)
+    perm[order] = np.roll(order, -1)
+    splits[name] = dataclasses.replace(e, tokens=e.tokens[perm])
+  return dataclasses.replace(ds, splits=splits)
+
+
 def batch_indices(seed: int, step: int, n: int, size: int, stream: int) -> np.ndarray:
   """Batches are a pure function of (seed, step): a resumed run draws the same ones."""
   rng = np.random.default_rng([seed, stream, step])
@@ -202,6 +214,8 @@ def train(args, cfg, data: dict) -> dict:
     with open(os.path.join(workdir, "config.json"), "w") as f:
       json.dump(record, f, indent=1, sort_keys=True)
 
+  if cfg.instructions == "unrelated":
+    ds = unrelated_instructions(ds, cfg.seed)
   world = sim.make_world(ds.graphs(), ds.features)
   agents = train_lib.make_agents(cfg, len(ds.vocab), ds.feature_dim)
   state = train_lib.init_state(cfg, agents)

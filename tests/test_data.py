@@ -214,3 +214,18 @@ def test_sampled_paths_follow_the_protocol(r2r_graphs, r2r_episodes):
     nb = a["nbr"][u.scan, u.path[:, k]]
     is_edge = (nb == u.path[:, k + 1][:, None]).any(-1)
     assert (is_edge | ~step).all()
+
+
+def test_path_that_is_not_a_chain_of_edges(tmp_path, r2r_graphs, r2r_vocab, r2r_episodes):
+  a, index = r2r_graphs
+  good = _good_item(r2r_episodes, r2r_graphs)
+  s = index.scan_id(good["scan"])
+  # Replace the second viewpoint by one that is not adjacent to the first.
+  first = index.node_id(good["scan"], good["path"][0])
+  far = int(np.argmax(a["dist"][s, first, :len(index.viewpoints[s])]))
+  item = dict(good, path=[good["path"][0], index.viewpoints[s][far]])
+  path = _write_split(tmp_path, [good, item])
+  e = r2r.load_episodes(path, index, r2r_vocab)
+  with pytest.raises(r2r.EpisodeError, match=r"record with path_id 1, field 'path\[1\]': not a neigh"):
+    r2r.check_path_edges(e, a, path)
+  r2r.check_path_edges(r2r_episodes("val_seen"), a, "R2R_val_seen.json")  # real paths are fine

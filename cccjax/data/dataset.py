@@ -74,6 +74,7 @@ def load_dataset(root: str, splits: Sequence[str] = r2r.SPLITS, features: str | 
       else:
         from cccjax.data import tfds_r2r  # deferred: importing TFDS costs seconds
         episodes[split] = tfds_r2r.load_episodes(root, split, index, voc, tfds_dir)
+    r2r.check_path_edges(episodes[split], arrays, path)
   store_path = resolve_features(root, features)
   feats, rows = None, None
   if store_path is not None:

@@ -182,3 +182,18 @@ def sample_paths(arrays: Mapping[str, np.ndarray], index: GraphIndex, scans: Seq
       start=padded[:, 0].copy(), heading=heading, goal=padded[:, -1].copy(), path=padded,
       path_len=np.array([len(p) for p in paths], np.int32),
       tokens=np.full((num, max_len), PAD, np.int32))
+
+
+def check_path_edges(episodes: Episodes, arrays: Mapping[str, np.ndarray], path: str) -> None:
+  """Every consecutive pair of a ground-truth path must be a navigation-graph edge."""
+  for k in range(episodes.path.shape[1] - 1):
+    u, v = episodes.path[:, k], episodes.path[:, k + 1]
+    step = (k + 1 < episodes.path_len)
+    nb = arrays["nbr"][episodes.scan, u]
+    edge = ((nb == v[:, None]) & arrays["nbr_mask"][episodes.scan, u]).any(-1)
+    bad = np.flatnonzero(step & ~edge)
+    if len(bad):
+      i = int(bad[0])
+      raise EpisodeError(f"{path}: record with path_id {episodes.instr_ids[i].rsplit('_', 1)[0]},"
+                         f" field 'path[{k + 1}]': not a neighbour of path[{k}] in the"
+                         f" navigation graph ({len(bad)} such episode(s))")

@@ -1,0 +1,64 @@
+"""Does the world reward grounding in both modalities? Three runs of one preset on val_unseen:
+
+  normal                        the preset as it is
+  vision zeroed                 trained and tested with no visual features (angle features only)
+  unrelated instruction         trained and tested with another episode's instruction
+
+  python -m experiments.grounding [--preset sf_base] [--scale cpu] [--out runs/grounding]
+
+The follower must beat both ablations by a clear margin; the table goes to grounding.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+from experiments import run as run_cli
+
+VARIANTS = (("normal", []), ("vision zeroed", ["--features", "none"]),
+            ("unrelated instruction", ["--set", "instructions=unrelated"]))
+
+
+def main(argv=None) -> int:
+  p = argparse.ArgumentParser(prog="python -m experiments.grounding", description=__doc__)
+  p.add_argument("--preset", default="sf_base")
+  p.add_argument("--scale", default="cpu")
+  p.add_argument("--steps", type=int)
+  p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--out", default=os.path.join("runs", "grounding"))
+  p.add_argument("--cache_dir", default=run_cli.DEFAULT_CACHE)
+  p.add_argument("--margin", type=float, default=0.05, help="required SR margin")
+  args = p.parse_args(argv)
+  rows = []
+  for name, extra in VARIANTS:
+    workdir = os.path.join(args.out, name.replace(" ", "_"))
+    path = os.path.join(workdir, "results.json")
+    if not os.path.exists(path):
+      argv = ["--preset", args.preset, "--scale", args.scale, "--seed", str(args.seed),
+              "--workdir", workdir, "--cache_dir", args.cache_dir, "--no-progress", *extra]
+      if args.steps:
+        argv += ["--steps", str(args.steps)]
+      rc = run_cli.main(argv)
+      if rc:
+        return rc
+    with open(path) as f:
+      r = json.load(f)["splits"]["val_unseen"]
+    rows.append((name, r["follower"]["sr"], r["random"]["sr"]))
+  lines = [f"{args.preset}, {args.scale} scale, seed {args.seed}: val_unseen SR", "",
+           "| follower | SR | random agent SR |", "|---|---|---|"]
+  lines += [f"| {n} | {sr:.3f} | {rnd:.3f} |" for n, sr, rnd in rows]
+  ok = all(rows[0][1] >= sr + args.margin for _, sr, _ in rows[1:])
+  lines += ["", f"normal beats both ablations by at least {args.margin}: {'yes' if ok else 'NO'}"]
+  table = "\n".join(lines)
+  os.makedirs(args.out, exist_ok=True)
+  with open(os.path.join(args.out, "grounding.md"), "w") as f:
+    f.write(table + "\n")
+  print(table)
+  return 0 if ok else 1
+
+
+if __name__ == "__main__":
+  sys.exit(main())
