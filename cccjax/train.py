@@ -283,7 +283,7 @@ def make_train_step(cfg: Config, agents: Agents, method: Method | None = None) -
       updates[a] = jax.tree.map(jnp.zeros_like, updates[a])
     params = optax.apply_updates(state.params, updates)
     baselines = _update_baselines(cfg, state.baselines, aux)
-    aux.update({f"gnorm_{a}": optax.global_norm(grads[a]) for a in AGENTS})
+    aux.update({f"gnorm_{a}": optax.tree.norm(grads[a]) for a in AGENTS})
     new = state.replace(step=state.step + 1, params=params, opt_state=opt_state,
                         baselines=baselines)
     return new, aux
