@@ -59,7 +59,8 @@ def bench_sim(data_dir: str, feature_dim: int, batch: int, steps: int, cache_dir
   R = int(ds.arrays["node_mask"].sum())
   feats = None
   if feature_dim:
-    feats = jax.random.normal(jax.random.key(0), (R, 36, feature_dim), jnp.float16)
+    feats = jax.block_until_ready(  # drawn before timing: async dispatch would bill it to compile
+        jax.random.normal(jax.random.key(0), (R, 36, feature_dim), jnp.float16))
     mask = ds.arrays["node_mask"]
     rows = (np.cumsum(mask.ravel()) - 1).reshape(mask.shape)
     ds = dataclasses.replace(ds, feat_row=np.where(mask, rows, 0).astype(np.int32))
