@@ -105,6 +105,7 @@ class Config:
   w_l2: float = 0.1
   w_adv: float = 1.0
   w_disc: float = 1.0
+  disc_loss: str = "bce"  # or "difference": the paper's d(V̄) - d(V) as written (losses.py)
   clip_norm: float = 40.0
   env_dropout: float = 0.4  # BT environmental dropout (REFERENCE B3)
   baseline_momentum: float = 0.9

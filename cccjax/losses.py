@@ -95,8 +95,13 @@ def creator_adv(d_cf):
   return jnp.log(1.0 - d_cf + _EPS)
 
 
-def discriminator_loss(logit_cf, logit_real):
-  """The discriminator learns d(V, X, A) > d(V̄, X, A) (paper: minimise d(V̄) - d(V)). Choice: the
-  logistic (BCE) form of that ordering, real -> 1 and counterfactual -> 0, because the raw
-  difference of sigmoids saturated at the cpu scale (d -> 0 for both within a few hundred steps)."""
-  return jnp.mean(jax.nn.softplus(logit_cf) + jax.nn.softplus(-logit_real))
+def discriminator_loss(logit_cf, logit_real, form: str = "bce"):
+  """The discriminator learns d(V, X, A) > d(V̄, X, A). form "difference" is the paper's
+  d(V̄) - d(V) as written; "bce" (default) is its logistic form, real -> 1, counterfactual -> 0.
+  Choice: "bce", because the raw difference of sigmoids saturated at the cpu scale (d -> 0 for
+  both within a few hundred steps)."""
+  if form == "difference":
+    return jnp.mean(jax.nn.sigmoid(logit_cf) - jax.nn.sigmoid(logit_real))
+  if form == "bce":
+    return jnp.mean(jax.nn.softplus(logit_cf) + jax.nn.softplus(-logit_real))
+  raise ValueError(f"unknown discriminator loss {form!r}; expected 'bce' or 'difference'")

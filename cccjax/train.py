@@ -187,7 +187,7 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
         d_cf = d(params["discriminator"], sg(cf_pano), sg(cf_act))  # d's loss: not the creator's
         d_fool = jax.nn.sigmoid(d(sg(params["discriminator"]), cf_pano, cf_act))  # not d's
         aux.update(d_real=jax.nn.sigmoid(d_real).mean(), d_cf=jax.nn.sigmoid(d_cf).mean())
-        aux["disc"] = losses.discriminator_loss(d_cf, d_real)
+        aux["disc"] = losses.discriminator_loss(d_cf, d_real, cfg.disc_loss)
         aux["creator_adv"] = losses.creator_adv(d_fool).mean()
         creator_loss += cfg.w_adv * aux["creator_adv"]
         total += cfg.w_disc * aux["disc"]

@@ -241,3 +241,12 @@ def test_one_train_step_of_every_preset(setup, preset, request):
   assert (m["gnorm_creator"] > 0) == uses_creator
   assert (m["gnorm_discriminator"] > 0) == (uses_creator and cfg.method.creator_adv)
   assert (m["gnorm_speaker"] > 0) == (not cfg.method.bt)
+
+
+def test_discriminator_loss_forms_order_real_above_counterfactual():
+  real, cf = jnp.array([2.0, 1.0]), jnp.array([-1.0, 0.5])
+  for form in ("bce", "difference"):
+    g_real, g_cf = jax.grad(lambda r, c: losses.discriminator_loss(c, r, form), (0, 1))(real, cf)
+    assert (g_real < 0).all() and (g_cf > 0).all(), form  # descent raises d(V), lowers d(V̄)
+  with pytest.raises(ValueError, match="unknown discriminator loss"):
+    losses.discriminator_loss(cf, real, "hinge")
