@@ -10,7 +10,6 @@ import collections
 from typing import Callable
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from cccjax import baselines, metrics, rollout, sim, text_metrics

@@ -19,7 +19,6 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 
 from cccjax.constants import (ANGLE_FEAT_DIM, HALF_HFOV, LEVEL_ROW, LOW_DOWN, LOW_FORWARD,

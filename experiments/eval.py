@@ -21,8 +21,7 @@ import sys
 import jax
 import numpy as np
 
-from cccjax import baselines, metrics, sim
-from cccjax.constants import NUM_HEADINGS, VIEW_STEP, LEVEL_ROW
+from cccjax import baselines, evaluate, metrics, sim
 from cccjax.data import dataset as dataset_lib
 
 DEFAULT_CACHE = os.path.join(os.path.expanduser("~"), ".cache", "cccjax")
@@ -52,11 +51,6 @@ def parse_args(argv):
   return p.parse_args(argv)
 
 
-def walk_headings(walk: baselines.Walk) -> tuple[np.ndarray, np.ndarray]:
-  views = np.asarray(walk.views)
-  return ((views % NUM_HEADINGS) * VIEW_STEP, (views // NUM_HEADINGS - LEVEL_ROW) * VIEW_STEP)
-
-
 def per_episode_metrics(ds: dataset_lib.Dataset, split: str, nodes, valid) -> dict:
   e = ds.splits[split]
   return jax.device_get(jax.jit(metrics.navigation_metrics)(
@@ -78,7 +72,7 @@ def run_agent(ds: dataset_lib.Dataset, split: str, agent: str, seed: int, out: s
   walk = jax.device_get(baselines.run_baseline_jit(
       world, e.take(np.arange(len(e))), agent, jax.random.key(seed)))
   if out:
-    heading, elevation = walk_headings(walk)
+    heading, elevation = evaluate.view_angles(walk.views)
     metrics.write_trajectories(out, e.instr_ids, metrics.trajectories_from_rollout(
         ds.index, e.scan, walk.nodes, walk.valid, heading, elevation))
   return metrics.summarize(per_episode_metrics(ds, split, walk.nodes, walk.valid))
@@ -86,7 +80,7 @@ def run_agent(ds: dataset_lib.Dataset, split: str, agent: str, seed: int, out: s
 
 def evaluate_run(args) -> dict:
   """Rebuilds the agents of a run directory and evaluates them on one split."""
-  from cccjax import checkpoint, config as config_lib, evaluate, train
+  from cccjax import checkpoint, config as config_lib, train
   path = os.path.join(args.run, "config.json")
   if not os.path.exists(path):
     raise UsageError(f"--run {args.run}: not a run directory (no config.json)")

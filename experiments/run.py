@@ -294,7 +294,7 @@ def train(args, cfg, data: dict) -> dict:
       latest.save(state, done)
       last_good = done
   bar.close()
-  results = final_results(cfg, ds, world, agents, state, data, args, workdir)
+  results = final_results(cfg, ds, world, agents, state, data, fol_eval, workdir)
   with open(os.path.join(workdir, "results.json"), "w") as f:
     json.dump(results, f, indent=1, sort_keys=True)
   table = results_table(results)
@@ -313,13 +313,12 @@ def train(args, cfg, data: dict) -> dict:
   return results
 
 
-def final_results(cfg, ds, world, agents, state, data, args, workdir) -> dict:
+def final_results(cfg, ds, world, agents, state, data, fol_eval, workdir) -> dict:
   """Follower and speaker of the final state beside the random agent / trivial speaker, plus
   the creator's keep-weights against the synthetic world's landmark views, and plots."""
   from cccjax import evaluate, text_metrics
   from experiments import plots
   s = cfg.s
-  fol_eval = evaluate.make_follower_eval(agents.follower, s.horizon)
   spk_eval = evaluate.make_speaker_eval(agents.speaker, s.max_decode)
   train_texts = evaluate.split_texts(os.path.join(data["root"], "annotations", "R2R_train.json"))
   trivial = evaluate.most_frequent_instruction(train_texts)

@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 
 from cccjax import baselines, sim
-from cccjax.constants import LOW_FORWARD, LOW_STOP
 
 HALF_FOV = math.radians(40)
 STEP = math.radians(30)

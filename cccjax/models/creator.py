@@ -11,7 +11,6 @@ V^r_t is the panorama of another episode at the same step t, chosen by the calle
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
 
 import flax.linen as nn
 import jax
