@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from cccjax import losses, rollout, sim
+from cccjax import losses, parallel, rollout, sim
 from cccjax.config import BASE, Config, Method
 from cccjax.constants import PAD
 from cccjax.models import (Creator, Discriminator, Follower, Speaker, make_creator,
@@ -263,13 +263,17 @@ def _update_baselines(cfg: Config, bl: dict, aux: dict) -> dict:
   return bl
 
 
-def make_train_step(cfg: Config, agents: Agents, method: Method | None = None) -> Callable:
+def make_train_step(cfg: Config, agents: Agents, method: Method | None = None,
+                    mesh: jax.sharding.Mesh | None = None) -> Callable:
   """train_step(world, state, labeled, unlabeled) -> (state, metrics), jitted once.
 
-  The world is an argument, not a closure constant, so large feature tables are never baked
-  into the compiled program; the state is donated.
+  Data parallel over `mesh` (default: every device): the batches are split along its 'data'
+  axis, world, state and metrics replicated; XLA inserts the gradient all-reduce. One device is
+  a one-device mesh. The world is an argument, not a closure constant, so large feature tables
+  are never baked into the compiled program; the state is donated.
   """
   method = cfg.method if method is None else method
+  mesh = parallel.make_mesh() if mesh is None else mesh
   loss = make_loss(cfg, agents, method)
   opt = make_optimizer(cfg)
   frozen = ("speaker",) if method.bt else ()
@@ -288,13 +292,19 @@ def make_train_step(cfg: Config, agents: Agents, method: Method | None = None) -
                         baselines=baselines)
     return new, aux
 
-  return jax.jit(train_step, donate_argnums=(1,))
+  # A batch that does not divide over the mesh is refused by jit, before tracing, with a
+  # ValueError (parallel.shard_batch refuses it first, with the sizes to use).
+  rep, data = parallel.replicated(mesh), parallel.batch_sharding(mesh)
+  return jax.jit(train_step, donate_argnums=(1,), in_shardings=(rep, rep, data, data),
+                 out_shardings=(rep, rep))
 
 
-def make_phased_step(cfg: Config, agents: Agents) -> Callable:
+def make_phased_step(cfg: Config, agents: Agents, mesh: jax.sharding.Mesh | None = None
+                     ) -> Callable:
   """The run's step function: the base method for `cfg.pretrain_steps` (IL-pretrained agents),
   then the preset's method. Each phase compiles once."""
-  steps = {m.name: make_train_step(cfg, agents, m) for m in {BASE, cfg.method}}
+  mesh = parallel.make_mesh() if mesh is None else mesh
+  steps = {m.name: make_train_step(cfg, agents, m, mesh) for m in {BASE, cfg.method}}
 
   def step(world, state, labeled, unlabeled, step_index: int):
     name = BASE.name if step_index < cfg.pretrain_steps else cfg.method.name

@@ -3,6 +3,11 @@
 The run directory holds config.json, metrics.jsonl, orbax checkpoints (latest, best val_unseen
 SR), plots and the final results table. Started again on the same directory, a run resumes from
 its latest checkpoint and ends exactly as an uninterrupted run would.
+
+Training is data parallel over every device. With --coordinator_address, --num_processes and
+--process_id, one such process per machine trains over the devices of all of them: each builds
+the same batches from the seed and feeds its own rows; process 0 writes the run directory's
+files (orbax writes the checkpoints from every process, as it needs).
 """
 
 from __future__ import annotations
@@ -47,7 +52,24 @@ def parse_args(argv):
   p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
                  help="config overrides, e.g. --set lr=3e-4 w_cycle=0.5")
   p.add_argument("--no-progress", dest="progress", action="store_false")
+  g = p.add_argument_group("many machines (jax.distributed; one process per machine)")
+  g.add_argument("--coordinator_address", help="host:port of process 0, e.g. 10.0.0.1:12355")
+  g.add_argument("--num_processes", type=int, help="processes in all")
+  g.add_argument("--process_id", type=int, help="this process, 0 .. num_processes - 1")
   return p.parse_args(argv)
+
+
+def distributed_args(args) -> dict | None:
+  """The jax.distributed.initialize arguments, or None for a single-process run."""
+  given = [args.coordinator_address, args.num_processes, args.process_id]
+  if all(v is None for v in given):
+    return None
+  if any(v is None for v in given):
+    raise UsageError("--coordinator_address, --num_processes and --process_id go together")
+  if args.num_processes < 1 or not 0 <= args.process_id < args.num_processes:
+    raise UsageError(f"--process_id {args.process_id}: expected 0 .. {args.num_processes - 1}")
+  return dict(coordinator_address=args.coordinator_address, num_processes=args.num_processes,
+              process_id=args.process_id)
 
 
 def list_presets() -> str:
@@ -86,9 +108,15 @@ def resolve_data(args, cfg) -> dict:
     if args.data_dir:
       root = args.data_dir
     else:
+      from cccjax import parallel
       from cccjax.data import synthetic
-      root = synthetic.ensure_world(os.path.join(args.cache_dir, "worlds"), cfg.s.world,
-                                    args.world_seed)
+      make = lambda: synthetic.ensure_world(os.path.join(args.cache_dir, "worlds"), cfg.s.world,
+                                            args.world_seed)
+      if parallel.is_primary():  # one process generates the world; the others then find it
+        root = make()
+      parallel.sync("world_ready")
+      if not parallel.is_primary():
+        root = make()
   else:
     root = args.data_dir
     if not root:
@@ -120,6 +148,7 @@ def device_info() -> dict:
   import jax
   d = jax.devices()[0]
   return dict(platform=d.platform, kind=d.device_kind, count=jax.device_count(),
+              processes=jax.process_count(),
               cpu=platform.processor() or platform.machine(), cores=os.cpu_count(),
               xla_flags=os.environ.get("XLA_FLAGS", ""))
 
@@ -146,12 +175,13 @@ def check_run_dir(workdir: str, record: dict) -> bool:
 
 
 class MetricsLog:
-  """metrics.jsonl; on resume, entries after the restored step are dropped (they are redone)."""
+  """metrics.jsonl; on resume, entries after the restored step are dropped (they are redone).
+  With `writer=False` (every process but 0) it reads and writes nothing."""
 
-  def __init__(self, path: str, keep_until: int):
-    self.path = path
+  def __init__(self, path: str, keep_until: int, writer: bool = True):
+    self.path, self.writer = path, writer
     rows = []
-    if os.path.exists(path):
+    if writer and os.path.exists(path):
       with open(path) as f:
         for line in f:
           try:
@@ -161,11 +191,14 @@ class MetricsLog:
           if row["step"] <= keep_until:
             rows.append(row)
     self.rows = rows
-    with open(path, "w") as f:
-      f.writelines(json.dumps(r, sort_keys=True) + "\n" for r in rows)
+    if writer:
+      with open(path, "w") as f:
+        f.writelines(json.dumps(r, sort_keys=True) + "\n" for r in rows)
 
   def write(self, row: dict) -> None:
     self.rows.append(row)
+    if not self.writer:
+      return
     with open(self.path, "a") as f:
       f.write(json.dumps(row, sort_keys=True) + "\n")
       f.flush()
@@ -197,47 +230,59 @@ def batch_indices(seed: int, step: int, n: int, size: int, stream: int) -> np.nd
 def train(args, cfg, data: dict) -> dict:
   import jax
   import jax.numpy as jnp
-  from cccjax import checkpoint, evaluate, sim
+  from cccjax import checkpoint, evaluate, parallel, sim
   from cccjax import train as train_lib
   from cccjax.data import dataset as dataset_lib, r2r
   from cccjax.models import param_count
 
   t_start = time.time()
+  mesh = parallel.make_mesh()
+  primary = parallel.is_primary()  # writes config.json, metrics.jsonl, plots and results
+  try:
+    parallel.check_divisible(mesh, cfg.batch_size, "batch size")
+    parallel.check_divisible(mesh, cfg.s.unlabeled_batch, "unlabeled batch size")
+  except ValueError as err:
+    raise UsageError(str(err)) from None
   ds = dataset_lib.load_dataset(data["root"], splits=("train", "val_seen", "val_unseen"),
                                 features=data["features"], cache_dir=args.cache_dir)
   workdir = args.workdir or os.path.join("runs", f"{cfg.preset}-{cfg.scale}-seed{cfg.seed}")
   record = dict(config=cfg.to_json(), data=data, feature_dim=ds.feature_dim,
                 versions=versions(), device=device_info())
   resuming = check_run_dir(workdir, record)
-  os.makedirs(workdir, exist_ok=True)
-  if not resuming:
-    with open(os.path.join(workdir, "config.json"), "w") as f:
-      json.dump(record, f, indent=1, sort_keys=True)
+  parallel.sync("run_dir_checked")  # every process has looked before process 0 writes
+  if primary:
+    os.makedirs(workdir, exist_ok=True)
+    if not resuming:
+      with open(os.path.join(workdir, "config.json"), "w") as f:
+        json.dump(record, f, indent=1, sort_keys=True)
 
   if cfg.instructions == "unrelated":
     ds = unrelated_instructions(ds, cfg.seed)
-  world = sim.make_world(ds.graphs(), ds.features)
+  world = sim.make_world(ds.graphs(), ds.features)  # this process's copy: evaluation
+  world_mesh = parallel.replicate(mesh, world)  # training
   agents = train_lib.make_agents(cfg, len(ds.vocab), ds.feature_dim)
-  state = train_lib.init_state(cfg, agents)
+  state = parallel.replicate(mesh, train_lib.init_state(cfg, agents))
   latest = checkpoint.Checkpoints(os.path.join(workdir, "ckpt"), max_to_keep=2)
   best = checkpoint.Checkpoints(os.path.join(workdir, "ckpt_best"), max_to_keep=1)
   restored = latest.restore(state) if resuming else None
   if restored is not None:
     state = restored
   start = int(state.step)
-  log = MetricsLog(os.path.join(workdir, "metrics.jsonl"), keep_until=start)
+  log = MetricsLog(os.path.join(workdir, "metrics.jsonl"), keep_until=start, writer=primary)
   best_sr = max([r["val_unseen"]["sr"] for r in log.rows if r["kind"] == "eval"], default=-1.0)
+  best_sr = float(parallel.broadcast(best_sr))  # only process 0 has read the log
+  say = print if primary else (lambda *a, **k: None)
   if start == 0:
-    print(f"{cfg.preset} ({cfg.follower} follower, method {cfg.method.name}), scale {cfg.scale},"
+    say(f"{cfg.preset} ({cfg.follower} follower, method {cfg.method.name}), scale {cfg.scale},"
           f" {cfg.num_steps} steps, data {data['root']} (F = {ds.feature_dim}); parameters: " +
           ", ".join(f"{a} {param_count(state.params[a]):,}" for a in train_lib.AGENTS))
   else:
-    print(f"resuming {workdir} at step {start}")
+    say(f"resuming {workdir} at step {start}")
 
   train_eps = ds.splits["train"]
   unlabeled = r2r.sample_paths(ds.arrays, ds.index, ds.split_scans("train"),
                                num=max(len(train_eps), 1000), seed=cfg.seed)
-  step_fn = train_lib.make_phased_step(cfg, agents)
+  step_fn = train_lib.make_phased_step(cfg, agents, mesh)
   fol_eval = evaluate.make_follower_eval(agents.follower, cfg.s.horizon)
   s = cfg.s
   log_every = max(1, min(50, cfg.num_steps // 20))
@@ -247,22 +292,26 @@ def train(args, cfg, data: dict) -> dict:
 
   def run_eval(st, step):
     row = dict(step=step, kind="eval")
+    params = parallel.local_copy(st.params["follower"])
     for split in ("val_seen", "val_unseen"):
-      summary, _, _ = evaluate.evaluate_follower(fol_eval, st.params["follower"], world,
-                                                 ds.splits[split], s.eval_batch)
+      summary, _, _ = evaluate.evaluate_follower(fol_eval, params, world, ds.splits[split],
+                                                 s.eval_batch)
       row[split] = summary
     return row
 
   from tqdm import tqdm
-  bar = tqdm(total=cfg.num_steps, initial=start, disable=not args.progress, dynamic_ncols=True,
+  bar = tqdm(total=cfg.num_steps, initial=start, disable=not (args.progress and primary),
+             dynamic_ncols=True,
              desc=cfg.preset, file=sys.stdout)
   compiled_at = None
   last_good = latest.steps()[-1] if latest.steps() else 0
   for i in range(start, cfg.num_steps):
     t0 = time.time()
+    # The same global batch in every process; each transfers only its own rows.
     lab = train_eps.take(batch_indices(cfg.seed, i, len(train_eps), cfg.batch_size, 0))
     unl = unlabeled.take(batch_indices(cfg.seed, i, len(unlabeled), s.unlabeled_batch, 1))
-    state, m = step_fn(world, state, lab, unl, i)
+    state, m = step_fn(world_mesh, state, parallel.shard_batch(mesh, lab),
+                       parallel.shard_batch(mesh, unl), i)
     if compiled_at is None:
       jax.block_until_ready(state)
       compiled_at = time.time() - t0  # the first step of this process includes the compile
@@ -286,30 +335,37 @@ def train(args, cfg, data: dict) -> dict:
       row = run_eval(state, done)
       log.write(row)
       sr = row["val_unseen"]["sr"]
-      bar.write(f"step {done}: val_seen SR {row['val_seen']['sr']:.3f}, val_unseen SR {sr:.3f}")
-      if sr > best_sr:
+      if primary:
+        bar.write(f"step {done}: val_seen SR {row['val_seen']['sr']:.3f}, val_unseen SR {sr:.3f}")
+      # Saving is collective: every process takes process 0's decision.
+      if bool(parallel.broadcast(sr > best_sr)):
         best_sr = sr
         best.save(state, done)
     if ckpt_now:
       latest.save(state, done)
       last_good = done
   bar.close()
-  results = final_results(cfg, ds, world, agents, state, data, fol_eval, workdir)
-  with open(os.path.join(workdir, "results.json"), "w") as f:
-    json.dump(results, f, indent=1, sort_keys=True)
-  table = results_table(results)
-  with open(os.path.join(workdir, "results.md"), "w") as f:
-    f.write(table + "\n")
-  try:
-    from experiments import plots
-    plots.learning_curves(log.rows, os.path.join(workdir, "plots", "learning_curves.png"), cfg.preset)
-  except ImportError:
-    pass
   latest.close()
   best.close()
-  print(table)
-  print(f"run directory: {workdir}; wall time {time.time() - t_start:.0f} s"
-        f" (first step, compile included: {compiled_at or 0:.0f} s)")
+  results = None
+  if primary:  # the final evaluation runs on process 0's own devices only
+    results = final_results(cfg, ds, world, agents, parallel.local_copy(state), data, fol_eval,
+                            workdir)
+    with open(os.path.join(workdir, "results.json"), "w") as f:
+      json.dump(results, f, indent=1, sort_keys=True)
+    table = results_table(results)
+    with open(os.path.join(workdir, "results.md"), "w") as f:
+      f.write(table + "\n")
+    try:
+      from experiments import plots
+      plots.learning_curves(log.rows, os.path.join(workdir, "plots", "learning_curves.png"),
+                            cfg.preset)
+    except ImportError:
+      pass
+    print(table)
+    print(f"run directory: {workdir}; wall time {time.time() - t_start:.0f} s"
+          f" (first step, compile included: {compiled_at or 0:.0f} s)")
+  parallel.sync("results_written")  # no process leaves before the run directory is complete
   return results
 
 
@@ -406,6 +462,10 @@ def main(argv=None) -> int:
     print(list_presets())
     return 0
   try:
+    dist = distributed_args(args)
+    if dist is not None:  # before anything asks jax for its devices
+      import jax
+      jax.distributed.initialize(**dist)
     cfg = build_config(args)
     data = resolve_data(args, cfg)
     train(args, cfg, data)
