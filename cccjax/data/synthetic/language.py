@@ -9,7 +9,10 @@ side they are on); and where it stops (next to a landmark seen within 2.4 m, in 
 at the top / bottom of the stairs). Each instruction then keeps a random subset of the optional
 events and realises them with synonyms, optional colour adjectives and a few clause orders, so the
 three instructions of a path differ. Rooms and landmarks are only identifiable through vision (the
-features show room types through doorways and objects at their bearing); turns are in the words.
+features show room types through doorways and objects at their bearing). Turns are in the words
+except where the step's goal is: a turn into a new room mostly goes unsaid ("go into the kitchen"),
+and a turn toward a landmark ahead mostly becomes "walk toward the sofa", as people write, so
+language alone leaves the way ambiguous at those branch points and vision must resolve it.
 
 Output is lower case with '.' and ',' only, so the reference tokenizer (REFERENCE C4) splits it
 into words and punctuation exactly.
@@ -26,15 +29,22 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
+from cccjax.constants import NUM_HEADINGS, VIEW_STEP
 from cccjax.data.graphs import direction
 from cccjax.data.synthetic.houses import House
 from cccjax.data.synthetic.lexicon import CATEGORIES, LANDMARKS, ROOM_WORDS
-from cccjax.data.synthetic.render import Rendered
+from cccjax.data.synthetic.render import LANDMARK_MIN_WEIGHT, Rendered
 
 _SPLIT = re.compile(r"(\W+)")
 SPECIALS = ("<PAD>", "<UNK>", "<EOS>")
 PASS_RADIUS = 2.6
 STOP_RADIUS = 2.4
+# Choice (paper silent, synthetic world): how often a turn into a new room goes unsaid, and how
+# often a turn toward a landmark ahead becomes "walk toward the x". Both make vision necessary.
+ROOM_TURN_DROP = 0.8
+TOWARD_PROB = 0.75
+TURN_WITH_TOWARD = 0.3  # "turn left and walk toward the sofa"
+TOWARD_WEIGHT = 0.35  # how clearly the chosen way's view must show that landmark
 
 
 def tokenize(sentence: str) -> list[str]:
@@ -84,6 +94,8 @@ class Event:
   via_door: bool = False
   obj: int = -1
   side: str = ""
+  ahead: bool = False  # pass: the object lies roughly in the direction of the move
+  toward: int = -1  # turn: a landmark that only the chosen way shows, or -1
   stop: str = ""  # stop: object | room | door | top | bottom
   flight: int = -1
 
@@ -134,6 +146,8 @@ _STOP_DOOR = ("stop in the doorway", "wait in the doorway", "stop at the door",
               "stand in the doorway", "stop in the door frame")
 _STOP_STAIRS = {"top": ("stop at the top of the {s}", "wait at the top of the {s}"),
                 "bottom": ("stop at the bottom of the {s}", "wait at the bottom of the {s}")}
+_TOWARD = ("walk toward the {o}", "head toward the {o}", "go to the {o}", "make your way to the {o}",
+           "approach the {o}", "walk over to the {o}", "head for the {o}")
 _JOIN = (" and ", " then ", ", then ", " and then ", ", and ")
 
 
@@ -147,6 +161,7 @@ class Describer:
     self.obj_pos = np.stack([o.pos for o in house.objects]) if house.objects else np.zeros((0, 3))
     self.landmark = np.array([o.category in LANDMARKS and o.category != "stairs"
                               for o in house.objects], bool)
+    self.nb = house.neighbours()
     self.stairs_of = collections.defaultdict(list)
     for k, o in enumerate(house.objects):
       if o.category == "stairs":
@@ -164,6 +179,27 @@ class Describer:
     ok = self.landmark & self.rendered.visible[vp] & (d <= radius)
     ok[list(exclude)] = False
     return [int(k) for k in np.argsort(d, kind="stable") if ok[k]]
+
+  def _toward(self, u: int, v: int) -> int:
+    """A landmark that the level view toward v shows clearly and no other way out of u shows."""
+    if not len(self.obj_pos):
+      return -1
+    h, _ = direction(self.pos[[u] * len(self.nb[u])], self.pos[self.nb[u]])
+    views = {w: int(round(float(hw) / VIEW_STEP)) % NUM_HEADINGS + NUM_HEADINGS
+             for w, hw in zip(self.nb[u], h)}
+    w_all = self.rendered.weights[u]  # (n_obj, 36)
+    ok = self.landmark & self.rendered.visible[u] & (w_all[:, views[v]] >= TOWARD_WEIGHT)
+    d_u = np.hypot(*(self.obj_pos[:, :2] - self.pos[u, :2]).T)
+    d_v = np.hypot(*(self.obj_pos[:, :2] - self.pos[v, :2]).T)
+    ok &= d_v < d_u  # the move gets closer to it
+    for w, ix in views.items():
+      if w != v and ix != views[v]:
+        ok &= w_all[:, ix] < LANDMARK_MIN_WEIGHT
+      elif w != v:
+        ok[:] = False  # two ways in one view: a landmark cannot tell them apart
+    if not ok.any():
+      return -1
+    return int(np.argmax(np.where(ok, w_all[:, views[v]], -1.0)))
 
   def events(self, path: Sequence[int], heading: float) -> list[Event]:
     h = self.house
@@ -197,7 +233,7 @@ class Describer:
         last_room = h.vps[v].room
         continue
       if t == 0 or turn != "straight":
-        out.append(Event("turn", turn=turn))
+        out.append(Event("turn", turn=turn, toward=self._toward(u, v)))
       room = self.room_of(v)
       if room < 0:
         door_since = True
@@ -218,7 +254,7 @@ class Describer:
           oh, _ = direction(self.pos[v], self.obj_pos[k])
           rel = math.degrees(_wrap(float(oh) - facing))
           side = "" if abs(rel) < 30 or abs(rel) > 150 else ("right" if rel > 0 else "left")
-          out.append(Event("pass", obj=k, side=side))
+          out.append(Event("pass", obj=k, side=side, ahead=abs(rel) < 50))
     g = path[-1]
     gv = h.vps[g]
     if gv.kind == "door":
@@ -253,11 +289,28 @@ class Describer:
     mentions: list[Mention] = []
     clauses: list[str] = []
     keep_pass = 1 + int(rng.random() < 0.25)
+    toward = -1  # a pass event already said as "walk toward the x"
     for i, ev in enumerate(events):
       nxt = events[i + 1] if i + 1 < len(events) else None
       if ev.kind == "turn":
-        if ev.turn == "straight" and nxt is not None and nxt.kind in ("enter", "along", "stairs") \
-            and rng.random() < 0.6:
+        if ev.toward >= 0 and rng.random() < TOWARD_PROB:
+          o = self._obj_words(rng, ev.toward)
+          mentions.append(Mention((ev.toward,), self.house.objects[ev.toward].category, o))
+          c = _pick(rng, _TOWARD).format(o=o)
+          if ev.turn != "straight" and rng.random() < TURN_WITH_TOWARD:
+            c = _pick(rng, _TURN[ev.turn]) + " and " + c
+          clauses.append(c)
+          continue
+        # Where the step's goal is visible, people name it rather than the turn, so a follower
+        # without vision cannot tell which way to go (the grounding check needs that).
+        if nxt is not None and nxt.kind == "pass" and nxt.ahead and rng.random() < TOWARD_PROB:
+          o = self._obj_words(rng, nxt.obj)
+          mentions.append(Mention((nxt.obj,), self.house.objects[nxt.obj].category, o))
+          clauses.append(_pick(rng, _TOWARD).format(o=o))
+          toward = i + 1
+          continue
+        if nxt is not None and nxt.kind in ("enter", "along", "stairs") and (
+            ev.turn == "straight" or rng.random() < ROOM_TURN_DROP):
           continue  # "walk into the kitchen" already says where to go
         if ev.turn.startswith("slight") and i > 0 and rng.random() < 0.7:
           continue  # people rarely mention the small bends of a route
@@ -284,7 +337,7 @@ class Describer:
         if rng.random() < 0.7:
           clauses.append(_pick(rng, _ALONG).format(r=_pick(rng, ROOM_WORDS["hallway"])))
       elif ev.kind == "pass":
-        if keep_pass == 0 or rng.random() < 0.5:
+        if i == toward or keep_pass == 0 or rng.random() < 0.5:
           continue
         keep_pass -= 1
         o = self._obj_words(rng, ev.obj)

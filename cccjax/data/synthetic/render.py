@@ -8,7 +8,8 @@ A1/C6) sums
   - the code of every object it can see (line of sight through the floor plan), weighted by the
     angle between the view centre and the object (the object's apparent size widens it) and faded
     with distance; an instance adds its colour code and a small instance-specific vector;
-  - a floor / ceiling code on the down / up rows, and Gaussian noise.
+  - a floor / ceiling code on the down / up rows, and Gaussian noise;
+then scaled by 0.5 sqrt(F), so a dimension is about as large as an angle-feature dimension.
 Codes are random unit vectors drawn from a FIXED seed (`APPEARANCE_SEED`) and the dimension only, so
 every house, split and world seed shares one visual vocabulary: vision learned in training houses
 transfers to unseen ones.
@@ -38,7 +39,8 @@ FADE = 3.5  # m; an object's weight halves at this distance
 ROW_REACH = (2.6, 12.0, 2.1)  # how far the down / level / up rows see, m
 LEVEL_FALLOFF = 5.0
 SUB_RAYS = (-math.radians(12.0), 0.0, math.radians(12.0))
-LANDMARK_MIN_WEIGHT = 0.25  # a view "shows" an object when its weight reaches this
+LANDMARK_MIN_WEIGHT = 0.25
+FEATURE_SCALE = 0.5  # per-dim RMS of a unit code once scaled  # a view "shows" an object when its weight reaches this
 
 _VIEW_H = np.array([(ix % NUM_HEADINGS) * VIEW_STEP for ix in range(NUM_VIEWS)])
 _VIEW_E = np.array([(ix // NUM_HEADINGS - 1) * VIEW_STEP for ix in range(NUM_VIEWS)])
@@ -201,7 +203,9 @@ def render_house(house: House, codes: Codes, rng: np.random.Generator) -> Render
       f = f + weights[i].T.astype(np.float64) @ obj_vec
     f = f + rng.standard_normal((NUM_VIEWS, dim)) * (NOISE / math.sqrt(dim))
     feats.append(f)
-  features = np.stack(feats).astype(np.float32)
+  # Unit codes have per-dim RMS 1/sqrt(F); scaled, a dim is about as large as an angle-feature dim
+  # (and a ResNet feature), so a freshly initialised layer does not start out deaf to vision.
+  features = (np.stack(feats) * (FEATURE_SCALE * math.sqrt(dim))).astype(np.float32)
   return Rendered(features, weights, visible, room_mix)
 
 
