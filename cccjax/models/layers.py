@@ -40,8 +40,10 @@ class ModelConfig:
 
 _SCALES = {
     "paper": dict(wemb=256, hidden=512, aemb=64, low_aemb=32, dot_dim=256),
-    # Choice: lighter speaker dropout at the cpu scale, where a few thousand steps must suffice.
-    "cpu": dict(wemb=64, hidden=128, aemb=32, low_aemb=16, dot_dim=64, speaker_dropout=0.3),
+    # Choice: lighter dropout at the cpu scale, where about a thousand steps must suffice (at 0.5
+    # the follower underfitted even the training houses and never learned to use vision).
+    "cpu": dict(wemb=64, hidden=128, aemb=32, low_aemb=16, dot_dim=64, dropout=0.25,
+                speaker_dropout=0.3),
     "smoke": dict(wemb=16, hidden=32, aemb=8, low_aemb=8, dot_dim=16),
 }
 
@@ -130,6 +132,37 @@ def _masked_step(cell: nn.Module, state: LSTMState, x: jax.Array,
   return new, jnp.where(m, out, 0.0)
 
 
+def run_lstms(weights, states, xs: jax.Array, mask: jax.Array, reverse):
+  """Runs D independent LSTMs over one padded sequence in a single loop (directions with
+  reverse[d] backwards in time). Every step's input projection is one matmul before the loop, so
+  only h @ W_h is sequential: fewer, larger ops (on CPU each op in a loop body costs dispatch).
+  Same gates as flax's OptimizedLSTMCell, masked positions keep the carry and emit zeros."""
+  # weights: D tuples (W_in (I, 4H), W_h (H, 4H), b (4H,)); states: D LSTMStates (B, H);
+  # xs: (B, L, I) float32; mask: (B, L) bool. Returns D final states and D outputs (B, L, H).
+  D, (b, L, _) = len(weights), xs.shape
+  flip = lambda x, d: x[::-1] if reverse[d] else x  # on time-major arrays
+  xi = jnp.dot(xs, jnp.concatenate([w[0] for w in weights], -1))  # (B, L, D*4H)
+  xi = jnp.moveaxis(xi.reshape(b, L, D, -1), 1, 0)  # (L, B, D, 4H)
+  xi = jnp.stack([flip(xi[:, :, d], d) for d in range(D)], 1)  # (L, D, B, 4H)
+  m = jnp.stack([flip(mask.T, d) for d in range(D)], 1)[..., None]  # (L, D, B, 1)
+  w_h = jnp.stack([w[1] for w in weights])  # (D, H, 4H)
+  bias = jnp.stack([w[2] for w in weights])[:, None]  # (D, 1, 4H)
+
+  def body(carry, inp):
+    c, h = carry
+    x, mt = inp
+    y = jnp.einsum("dbh,dhk->dbk", h, w_h) + bias + x
+    i, f, g, o = jnp.split(y, 4, axis=-1)
+    new_c = jax.nn.sigmoid(f) * c + jax.nn.sigmoid(i) * jnp.tanh(g)
+    new_h = jax.nn.sigmoid(o) * jnp.tanh(new_c)
+    return (jnp.where(mt, new_c, c), jnp.where(mt, new_h, h)), jnp.where(mt, new_h, 0.0)
+
+  init = (jnp.stack([s.c for s in states]), jnp.stack([s.h for s in states]))
+  (c, h), out = jax.lax.scan(body, init, (xi, m))  # out: (L, D, B, H)
+  finals = [LSTMState(c[d], h[d]) for d in range(D)]
+  return finals, [jnp.moveaxis(flip(out[:, d], d), 0, 1) for d in range(D)]
+
+
 class LSTM(nn.Module):
   """One LSTM cell, usable one step at a time (`__call__`) or over a padded sequence (`scan`)."""
   features: int
@@ -142,16 +175,20 @@ class LSTM(nn.Module):
     # x: (B, I) float32; mask: (B,) bool or None
     return _masked_step(self.cell, state, x, mask)
 
+  def weights(self, in_dim: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """The cell's parameters as W_in (I, 4H), W_h (H, 4H), b (4H,), gates in the cell's order
+    (i, f, g, o); the parameters themselves keep the cell's names and initialisers."""
+    if self.is_initializing():  # create them, as a first step would
+      self.cell(tuple(zero_state(1, self.features)), jnp.zeros((1, in_dim), jnp.float32))
+    p = self.cell.variables["params"]
+    cat = lambda pre, leaf: jnp.concatenate([p[f"{pre}{g}"][leaf] for g in "ifgo"], axis=-1)
+    return cat("i", "kernel"), cat("h", "kernel"), cat("h", "bias")
+
   def scan(self, state: LSTMState, xs: jax.Array, mask: jax.Array,
            reverse: bool = False) -> tuple[LSTMState, jax.Array]:
     # xs: (B, L, I) float32; mask: (B, L) bool. Returns the final state and outputs (B, L, H).
-    def body(cell, carry, inp):
-      x, m = inp
-      return _masked_step(cell, carry, x, m)
-
-    run = nn.scan(body, variable_broadcast="params", split_rngs={"params": False},
-                  in_axes=1, out_axes=1, reverse=reverse)
-    return run(self.cell, state, (xs, mask))
+    (final,), (out,) = run_lstms([self.weights(xs.shape[-1])], [state], xs, mask, [reverse])
+    return final, out
 
 
 class Encoded(NamedTuple):
@@ -177,10 +214,13 @@ class SeqEncoder(nn.Module):
     # xs: (B, L, I) float32; mask: (B, L) bool
     b = xs.shape[0]
     per_dir = self.hidden // 2 if self.bidirectional else self.hidden
-    f_state, f_out = self.fwd.scan(zero_state(b, per_dir), xs, mask)
     if not self.bidirectional:
+      f_state, f_out = self.fwd.scan(zero_state(b, per_dir), xs, mask)
       return Encoded(f_out, f_state)
-    b_state, b_out = self.bwd.scan(zero_state(b, per_dir), xs, mask, reverse=True)
+    # Both directions in one loop (the backward one reversed in time).
+    (f_state, b_state), (f_out, b_out) = run_lstms(
+        [self.fwd.weights(xs.shape[-1]), self.bwd.weights(xs.shape[-1])],
+        [zero_state(b, per_dir)] * 2, xs, mask, [False, True])
     final = LSTMState(jnp.concatenate([f_state.c, b_state.c], -1),
                       jnp.concatenate([f_state.h, b_state.h], -1))
     return Encoded(jnp.concatenate([f_out, b_out], -1), final)
