@@ -222,6 +222,17 @@ def test_distributed_flags_go_together():
       run_cli.distributed_args(run_cli.parse_args(bad))
 
 
+def test_run_refuses_a_batch_that_does_not_divide(tiny_world_dir, tmp_path):
+  out = subprocess.run(
+      [sys.executable, "-m", "experiments.run", "--preset", "sf_base", "--scale", "smoke",
+       "--set", "batch=6", "--workdir", str(tmp_path / "w"), "--data_dir", tiny_world_dir,
+       "--cache_dir", str(tmp_path / "cache")], cwd=REPO, capture_output=True, text=True,
+      env={**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={DEVICES}"})
+  assert out.returncode == 2, out.stderr[-2000:]
+  assert "batch size 6 does not divide over the 4 devices" in out.stderr
+  assert not (tmp_path / "w").exists()
+
+
 def test_only_the_writer_touches_metrics(tmp_path):
   from experiments import run as run_cli
   path = tmp_path / "metrics.jsonl"
