@@ -62,11 +62,15 @@ def make_optimizer(cfg: Config) -> optax.GradientTransformation:
   return optax.multi_transform(transforms, {a: a for a in AGENTS})
 
 
-def init_state(cfg: Config, agents: Agents, key: jax.Array | None = None) -> TrainState:
+def init_state(cfg: Config, agents: Agents, key: jax.Array | None = None,
+               mesh: jax.sharding.Mesh | None = None) -> TrainState:
   """Initial parameters, optimizer state and baselines, from `cfg.seed` (jitted: eager init of
-  the LSTMs is slow on CPU)."""
+  the LSTMs is slow on CPU), replicated over `mesh` (default: every device) as the train step
+  returns them, so its first call and every later one share one compiled entry."""
+  mesh = parallel.make_mesh() if mesh is None else mesh
   key = jax.random.key(cfg.seed, impl=cfg.prng_impl) if key is None else key
-  return jax.jit(_init_state, static_argnums=(0, 1))(cfg, agents, key)
+  init = jax.jit(_init_state, static_argnums=(0, 1), out_shardings=parallel.replicated(mesh))
+  return init(cfg, agents, parallel.replicate(mesh, key))
 
 
 def _init_state(cfg: Config, agents: Agents, key: jax.Array) -> TrainState:

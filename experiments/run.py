@@ -261,7 +261,7 @@ def train(args, cfg, data: dict) -> dict:
   world = sim.make_world(ds.graphs(), ds.features)  # this process's copy: evaluation
   world_mesh = parallel.replicate(mesh, world)  # training
   agents = train_lib.make_agents(cfg, len(ds.vocab), ds.feature_dim)
-  state = parallel.replicate(mesh, train_lib.init_state(cfg, agents))
+  state = train_lib.init_state(cfg, agents, mesh=mesh)
   latest = checkpoint.Checkpoints(os.path.join(workdir, "ckpt"), max_to_keep=2)
   best = checkpoint.Checkpoints(os.path.join(workdir, "ckpt_best"), max_to_keep=1)
   restored = latest.restore(state) if resuming else None

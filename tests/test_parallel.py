@@ -50,7 +50,7 @@ def train_steps(preset, ds, world, unl, mesh) -> dict:
   the final parameters, optimizer state and baselines, as flat name -> array."""
   cfg = config.make_config(preset, "smoke")
   agents = train.make_agents(cfg, len(ds.vocab), ds.feature_dim)
-  state = parallel.replicate(mesh, train.init_state(cfg, agents))
+  state = train.init_state(cfg, agents, mesh=mesh)
   step = train.make_train_step(cfg, agents, mesh=mesh)
   world = parallel.replicate(mesh, world)
   out = {}
