@@ -4,7 +4,7 @@
   vision zeroed                 trained and tested with no visual features (angle features only)
   unrelated instruction         trained and tested with another episode's instruction
 
-  python -m experiments.grounding [--preset sf_base] [--scale cpu] [--out runs/grounding]
+  python -m experiments.grounding [--preset sf_base] [--scale cpu] [--steps 4000] [--out runs/grounding]
 
 The follower must beat both ablations by a clear margin; the table goes to grounding.md.
 """
@@ -26,7 +26,9 @@ def main(argv=None) -> int:
   p = argparse.ArgumentParser(prog="python -m experiments.grounding", description=__doc__)
   p.add_argument("--preset", default="sf_base")
   p.add_argument("--scale", default="cpu")
-  p.add_argument("--steps", type=int)
+  # Choice: longer than the main run's 1200 steps; grounding words in what the follower sees is
+  # learned after the turn words are, and at 1200 steps the two followers had not yet parted.
+  p.add_argument("--steps", type=int, default=4000)
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--out", default=os.path.join("runs", "grounding"))
   p.add_argument("--cache_dir", default=run_cli.DEFAULT_CACHE)
