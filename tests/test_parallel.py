@@ -25,9 +25,7 @@ DEVICES = 4
 STEPS = 2  # the second step's losses are computed from the first step's parameters
 
 
-def _setup(ds):
-  # As test_train's fixtures build them: the one-device programs are then the ones test_train
-  # compiles, and the session's XLA cache serves both.
+def _setup(ds):  # as test_train's fixtures build them
   world = sim.make_world(ds.graphs(), ds.features)
   unl = r2r.sample_paths(ds.arrays, ds.index, ds.split_scans("train"), 32, seed=0)
   return world, unl
@@ -61,6 +59,7 @@ def train_steps(preset, ds, world, unl, mesh) -> dict:
   out.update(_flat("params", state.params))
   out.update(_flat("opt_state", state.opt_state))
   out.update(_flat("baselines", state.baselines))
+  out["devices"] = np.array(len(jax.tree.leaves(state.params)[0].sharding.device_set))
   return out
 
 
@@ -81,7 +80,7 @@ def _sharded_main(world_dir, cache_dir, out_dir):
   _, u = _batches(ds, unl, cfg, 0)
   six = ds.splits["train"].take(np.arange(6))
   for name, call in (("shard_batch", lambda: parallel.shard_batch(mesh, six)),
-                     ("step", lambda: step(world, train.init_state(cfg, agents), six, u))):
+                     ("step", lambda: step(world, train.init_state(cfg, agents, mesh=mesh), six, u))):
     try:  # before any compilation
       call()
     except ValueError as err:
@@ -151,8 +150,7 @@ def test_sharded_step_equals_one_device_step(sharded_and_reference, preset):
     np.testing.assert_allclose(b[k], a[k], rtol=1e-4, atol=1e-5, err_msg=k)
   for k in (k for k in a if k.startswith("opt_state")):
     np.testing.assert_allclose(b[k], a[k], rtol=1e-4, atol=1e-7, err_msg=k)
-  changed = [k for k in a if k.startswith("params") and not np.array_equal(a[k], b[k])]
-  assert changed, "no parameter differs at all: did the sharded run use one device?"
+  assert int(a["devices"]) == 1 and int(b["devices"]) == DEVICES
 
 
 # --- several processes ----------------------------------------------------------------------------
