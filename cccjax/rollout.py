@@ -17,6 +17,7 @@ import jax.numpy as jnp
 from cccjax import sim
 from cccjax.constants import LOW_STOP, NUM_VIEWS
 from cccjax.models.follower import LOW_START, Follower, LowObs
+from cccjax.models.layers import save_random_bits
 
 MODES = ("teacher", "sample", "greedy")
 
@@ -66,6 +67,7 @@ class Route(NamedTuple):
   mask: jax.Array  # (B, T) bool steps on the route (moves + the final STOP)
 
 
+@jax.named_scope("route")  # names the ops in profiles (experiments.bench --profile)
 def route_from_nodes(world: sim.World, scan, nodes, length, heading,
                      scene: Scene | None = None) -> Route:
   """Walks `nodes` (B, T) (consecutive entries must be graph neighbours) for `length` (B,) steps,
@@ -139,6 +141,13 @@ def follow(follower: Follower, params, world: sim.World, batch: dict, tokens, to
   """Runs the follower on instructions `tokens` from each episode's start for `horizon` steps."""
   if mode not in MODES:
     raise ValueError(f"unknown rollout mode {mode!r}; expected one of {MODES}")
+  with jax.named_scope(f"follow_{mode}"):  # names the ops in profiles
+    return _follow(follower, params, world, batch, tokens, tok_mask, key, mode, horizon, scene,
+                   env_mask, train, python_loop)
+
+
+def _follow(follower, params, world, batch, tokens, tok_mask, key, mode, horizon, scene,
+            env_mask, train, python_loop) -> Rollout:
   low = follower.low_level
   K = world.graphs.num_slots
   stop = LOW_STOP if low else K
@@ -181,6 +190,9 @@ def follow(follower: Follower, params, world: sim.World, batch: dict, tokens, to
     return (new, fs, action), out
 
   prev0 = jnp.full((B,), LOW_START, jnp.int32)
+  # A step is recomputed in the backward pass from the carry (a step's panorama and attention
+  # intermediates are most of the step's memory); only its random bits are stored.
+  body = jax.checkpoint(body, policy=save_random_bits, prevent_cse=False)  # in a scan: no CSE risk
   (final, fs, prev), out = scan(body, (st0, fstate, prev0), jnp.arange(horizon), python_loop)
   action, logp, ent, value, reward, mask, nodes, views, valid = out
   # Bootstrap value for episodes still running at the horizon: one more critic evaluation.

@@ -8,6 +8,7 @@ time and one compile serves every sequence length.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Callable, NamedTuple
 
 import flax.linen as nn
@@ -132,33 +133,43 @@ def _masked_step(cell: nn.Module, state: LSTMState, x: jax.Array,
   return new, jnp.where(m, out, 0.0)
 
 
+def save_random_bits(prim, *_, **__) -> bool:
+  """Remat policy for loop bodies: keep only random bits. Recomputing the rest in the backward
+  pass beats storing a step's intermediates (GBs at the paper scale) on CPU, but dropout masks
+  cost more to redraw (RBG bits) than to store."""
+  return prim.name == "random_bits"
+
+
 def run_lstms(weights, states, xs: jax.Array, mask: jax.Array, reverse):
   """Runs D independent LSTMs over one padded sequence in a single loop (directions with
-  reverse[d] backwards in time). Every step's input projection is one matmul before the loop, so
-  only h @ W_h is sequential: fewer, larger ops (on CPU each op in a loop body costs dispatch).
-  Same gates as flax's OptimizedLSTMCell, masked positions keep the carry and emit zeros."""
+  reverse[d] backwards in time): half the loop steps of one loop per direction. Same gates and
+  summation order as flax's OptimizedLSTMCell; masked positions keep the carry and emit zeros."""
   # weights: D tuples (W_in (I, 4H), W_h (H, 4H), b (4H,)); states: D LSTMStates (B, H);
   # xs: (B, L, I) float32; mask: (B, L) bool. Returns D final states and D outputs (B, L, H).
-  D, (b, L, _) = len(weights), xs.shape
+  D = len(weights)
   flip = lambda x, d: x[::-1] if reverse[d] else x  # on time-major arrays
-  xi = jnp.dot(xs, jnp.concatenate([w[0] for w in weights], -1))  # (B, L, D*4H)
-  xi = jnp.moveaxis(xi.reshape(b, L, D, -1), 1, 0)  # (L, B, D, 4H)
-  xi = jnp.stack([flip(xi[:, :, d], d) for d in range(D)], 1)  # (L, D, B, 4H)
+  x = jnp.moveaxis(xs, 1, 0)
+  x = jnp.stack([flip(x, d) for d in range(D)], 1)  # (L, D, B, I)
   m = jnp.stack([flip(mask.T, d) for d in range(D)], 1)[..., None]  # (L, D, B, 1)
+  w_in = jnp.stack([w[0] for w in weights])  # (D, I, 4H)
   w_h = jnp.stack([w[1] for w in weights])  # (D, H, 4H)
   bias = jnp.stack([w[2] for w in weights])[:, None]  # (D, 1, 4H)
 
+  # Rematerialised in the backward pass: saving a step's gates costs ~13 (B, H) arrays per step
+  # (a GB at the paper scale); recomputing them from the carry is cheaper than that traffic on CPU.
+  @functools.partial(jax.checkpoint, policy=jax.checkpoint_policies.nothing_saveable,
+                     prevent_cse=False)  # in a scan: no CSE to prevent
   def body(carry, inp):
     c, h = carry
-    x, mt = inp
-    y = jnp.einsum("dbh,dhk->dbk", h, w_h) + bias + x
+    x_t, m_t = inp
+    y = jnp.einsum("dbh,dhk->dbk", h, w_h) + bias + jnp.einsum("dbi,dik->dbk", x_t, w_in)
     i, f, g, o = jnp.split(y, 4, axis=-1)
     new_c = jax.nn.sigmoid(f) * c + jax.nn.sigmoid(i) * jnp.tanh(g)
     new_h = jax.nn.sigmoid(o) * jnp.tanh(new_c)
-    return (jnp.where(mt, new_c, c), jnp.where(mt, new_h, h)), jnp.where(mt, new_h, 0.0)
+    return (jnp.where(m_t, new_c, c), jnp.where(m_t, new_h, h)), jnp.where(m_t, new_h, 0.0)
 
   init = (jnp.stack([s.c for s in states]), jnp.stack([s.h for s in states]))
-  (c, h), out = jax.lax.scan(body, init, (xi, m))  # out: (L, D, B, H)
+  (c, h), out = jax.lax.scan(body, init, (x, m))  # out: (L, D, B, H)
   finals = [LSTMState(c[d], h[d]) for d in range(D)]
   return finals, [jnp.moveaxis(flip(out[:, d], d), 0, 1) for d in range(D)]
 

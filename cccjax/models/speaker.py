@@ -16,7 +16,8 @@ import jax.numpy as jnp
 
 from cccjax.constants import ANGLE_FEAT_DIM, EOS, NUM_VIEWS, PAD, UNK
 from cccjax.models.layers import (FeatureDropout, LSTM, LSTMState, ModelConfig, SeqEncoder,
-                                  SoftDotAttention, check_view_dim, rngs_for, zero_state)
+                                  SoftDotAttention, check_view_dim, rngs_for, save_random_bits,
+                                  zero_state)
 
 
 class Decoded(NamedTuple):
@@ -169,9 +170,12 @@ class Speaker:
              jnp.where(valid, _safe_entropy(logp_all), 0.0))
       return (lstm, out[0], done | (tok == EOS)), out
 
+    # Recomputed in the backward pass from the carry, random bits stored (as rollout.follow).
+    body = jax.checkpoint(body, policy=save_random_bits, prevent_cse=False)
     start = (self.init_carry(b), jnp.full((b,), self.bos, jnp.int32), jnp.zeros((b,), bool))
     # Choice (paper silent): a row that never emits EOS within max_len is not cut with a forced EOS.
-    _, (toks, valid, logp, ent) = jax.lax.scan(body, start, jnp.arange(max_len - 1))
+    with jax.named_scope("speaker_decode"):  # names the ops in profiles
+      _, (toks, valid, logp, ent) = jax.lax.scan(body, start, jnp.arange(max_len - 1))
     toks, valid, logp, ent = (x.T for x in (toks, valid, logp, ent))  # time-major -> (B, Lmax-1)
     tokens = jnp.concatenate([jnp.full((b, 1), self.bos, jnp.int32), toks], axis=1)
     tok_mask = jnp.concatenate([jnp.ones((b, 1), bool), valid], axis=1)
