@@ -17,7 +17,7 @@ import jax.numpy as jnp
 from cccjax import sim
 from cccjax.constants import LOW_STOP, NUM_VIEWS
 from cccjax.models.follower import LOW_START, Follower, LowObs
-from cccjax.models.layers import save_random_bits
+from cccjax.models.layers import save_random_bits, step_keys
 
 MODES = ("teacher", "sample", "greedy")
 
@@ -27,8 +27,8 @@ def scan(body, carry, xs, python_loop: bool = False):
   if not python_loop:
     return jax.lax.scan(body, carry, xs)
   outs = []
-  for t in range(len(xs)):
-    carry, out = body(carry, xs[t])
+  for t in range(len(jax.tree.leaves(xs)[0])):
+    carry, out = body(carry, jax.tree.map(lambda x: x[t], xs))
     outs.append(out)
   return carry, jax.tree.map(lambda *x: jnp.stack(x), *outs)
 
@@ -156,9 +156,8 @@ def _follow(follower, params, world, batch, tokens, tok_mask, key, mode, horizon
   st0 = sim.reset(world, batch["scan"], batch["start"], batch["heading"], batch["goal"])
   B = st0.node.shape[0]
 
-  def body(carry, t):
+  def body(carry, keys):  # keys: (2,) this step's dropout and sampling keys
     st, fs, prev = carry
-    k = jax.random.fold_in(key, t)
     visual = scene_visual(world, st, scene)
     if low:
       o = sim.observe_low(world, st, visual)
@@ -166,13 +165,12 @@ def _follow(follower, params, world, batch, tokens, tok_mask, key, mode, horizon
     else:
       obs = sim.observe(world, st, visual)
       mask, teacher = obs.cand_mask, sim.teacher_action(world, st)
-    fs, logits, value = follower.step(params, fs, obs, ctx, ctx_mask,
-                                      jax.random.fold_in(k, 0), train, env_mask)
+    fs, logits, value = follower.step(params, fs, obs, ctx, ctx_mask, keys[0], train, env_mask)
     logp_all = jax.nn.log_softmax(jnp.where(mask, logits, -jnp.inf), axis=-1)
     if mode == "teacher":
       action = teacher
     elif mode == "sample":
-      action = jax.random.categorical(jax.random.fold_in(k, 1), logp_all, axis=-1)
+      action = jax.random.categorical(keys[1], logp_all, axis=-1)
     else:
       action = jnp.argmax(logp_all, axis=-1)
     action = action.astype(jnp.int32)
@@ -193,7 +191,8 @@ def _follow(follower, params, world, batch, tokens, tok_mask, key, mode, horizon
   # A step is recomputed in the backward pass from the carry (a step's panorama and attention
   # intermediates are most of the step's memory); only its random bits are stored.
   body = jax.checkpoint(body, policy=save_random_bits, prevent_cse=False)  # in a scan: no CSE risk
-  (final, fs, prev), out = scan(body, (st0, fstate, prev0), jnp.arange(horizon), python_loop)
+  (final, fs, prev), out = scan(body, (st0, fstate, prev0), step_keys(key, horizon, 2),
+                                python_loop)
   action, logp, ent, value, reward, mask, nodes, views, valid = out
   # Bootstrap value for episodes still running at the horizon: one more critic evaluation.
   visual = scene_visual(world, final, scene)

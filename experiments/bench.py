@@ -86,7 +86,8 @@ def peak_rss_mb() -> float:
 
 
 def matmul_rate(n: int = 2048, repeats: int = 7) -> float:
-  """FLOP/s of a jitted n x n float32 matmul (median of repeats): the machine's attainable rate."""
+  """FLOP/s of a jitted n x n float32 matmul, the best of repeats: the rate the machine attains
+  (on a shared machine the median moves with the other jobs)."""
   import jax
   import jax.numpy as jnp
   a = jax.random.normal(jax.random.key(0), (n, n), jnp.float32)
@@ -98,7 +99,7 @@ def matmul_rate(n: int = 2048, repeats: int = 7) -> float:
     t = time.perf_counter()
     jax.block_until_ready(mm(a, b))
     times.append(time.perf_counter() - t)
-  return 2.0 * n ** 3 / float(np.median(times))
+  return 2.0 * n ** 3 / float(np.min(times))
 
 
 def memory_mb(compiled) -> dict:
@@ -187,10 +188,12 @@ def without_remat():
     jax.checkpoint = real
 
 
-def model_flops(fn, *args) -> dict:
+def model_flops(make_fn, *args) -> dict:
+  """jaxpr_flops of a function built and traced without remat. Built afresh: jax caches traces of
+  the transformed closures inside a function it has traced before, remat included."""
   import jax
   with without_remat():
-    return jaxpr_flops(jax.make_jaxpr(fn)(*args))
+    return jaxpr_flops(jax.make_jaxpr(make_fn())(*args))
 
 
 def _sync_time(fn, *args) -> float:
@@ -282,7 +285,7 @@ def bench_train(preset: str, scale: str, batch: int, steps: int, warmup: int,
   rss_compile = peak_rss_mb()
   flops_xla = xla_flops(compiled)
   mem = memory_mb(compiled)
-  counts = model_flops(step, *args)
+  counts = model_flops(lambda: train.make_train_step(cfg, s["agents"]), *args)
   executed = jaxpr_flops(jax.make_jaxpr(step)(*args))
   rate = matmul_rate()
 
@@ -306,6 +309,7 @@ def bench_train(preset: str, scale: str, batch: int, steps: int, warmup: int,
     times.append(time.perf_counter() - t)
     cpu.append(time.process_time() - c)
   counter.active = False
+  rate = max(rate, matmul_rate())  # before and after the steps: the better of the two
   step_s = float(np.median(times))
   loss = float(m["loss"])
   return dict(kind="train", preset=preset, scale=scale, batch=cfg.batch_size,
@@ -417,7 +421,7 @@ def _timed_piece(name: str, fn, args, grad_argnums, repeats: int) -> dict:
   row["compile_fwd_s"] = time.perf_counter() - t
   jax.block_until_ready(c(*args))
   row["fwd_ms"] = 1e3 * _median_time(c, *args, repeats=repeats)
-  row["gflop_fwd"] = model_flops(fn, *args)["total"] / 1e9
+  row["gflop_fwd"] = jaxpr_flops(jax.make_jaxpr(fn)(*args))["total"] / 1e9
   if grad_argnums:
     both = jax.jit(jax.value_and_grad(fn, argnums=grad_argnums))
     t = time.perf_counter()
@@ -426,7 +430,7 @@ def _timed_piece(name: str, fn, args, grad_argnums, repeats: int) -> dict:
     row["temp_mb_fwdbwd"] = memory_mb(c).get("temp_mb")
     jax.block_until_ready(c(*args))
     row["fwdbwd_ms"] = 1e3 * _median_time(c, *args, repeats=repeats)
-    row["gflop_fwdbwd"] = model_flops(both, *args)["total"] / 1e9
+    row["gflop_fwdbwd"] = jaxpr_flops(jax.make_jaxpr(both)(*args))["total"] / 1e9
   else:
     row["fwdbwd_ms"], row["gflop_fwdbwd"] = row["fwd_ms"], row["gflop_fwd"]
   return row
@@ -767,7 +771,7 @@ def profile_text(p: dict, mach: dict) -> str:
   lines += ["", "Pieces, each jitted alone at the step's shapes ([E]: vmapped over the environments,",
            "factual and counterfactual, as in train.make_loss). fwd+bwd: value_and_grad w.r.t.",
            "the parameters the piece trains.", "",
-           f"{'piece':<78} {'fwd ms':>8} {'fwd+bwd':>8} {'share':>6} {'GFLOP':>7} {'GFLOP/s':>8}"
+           f"{'piece':<78} {'fwd ms':>8} {'fwd+bwd':>8} {'share':>6} {'GFLOP*':>7} {'GFLOP/s':>8}"
            f" {'temp MB':>8}"]
   total = sum(r["fwdbwd_ms"] for r in p["pieces"]) or 1.0
   for r in p["pieces"]:
@@ -776,6 +780,7 @@ def profile_text(p: dict, mach: dict) -> str:
                  f" {1e3 * r['gflop_fwdbwd'] / max(r['fwdbwd_ms'], 1e-9):>8.1f}"
                  f" {r.get('temp_mb_fwdbwd') or 0:>8.0f}")
   lines.append(f"{'sum of pieces':<78} {'':>8} {total:>8.1f}")
+  lines.append("* executed FLOPs of fwd+bwd, the recomputation of rematerialised loop bodies included")
   if "step_ms" in p:
     lines.append(f"{'full step (one fused program)':<78} {'':>8} {p['step_ms']:>8.1f}")
   tr = p.get("trace")
@@ -862,7 +867,7 @@ def tables(rows: list[dict], mach: dict, note: str) -> str:
   out = [f"Machine: {machine_line(mach)}." + (f" {note}" if note else ""), ""]
   mm = [r for r in rows if r.get("kind") == "matmul" and "error" not in r]
   if mm:
-    out.append("Matmul rate (jitted 2048 x 2048 float32, median): " +
+    out.append("Matmul rate (jitted 2048 x 2048 float32, best of 7): " +
                ", ".join(f"{r['matmul_gflops']:.0f}" for r in mm) + " GFLOP/s"
                " (start and end of the run).")
     out.append("")

@@ -133,6 +133,14 @@ def _masked_step(cell: nn.Module, state: LSTMState, x: jax.Array,
   return new, jnp.where(m, out, 0.0)
 
 
+def step_keys(key: jax.Array, steps: int, per_step: int) -> jax.Array:
+  """(steps, per_step) keys, [t, j] = fold_in(fold_in(key, t), j): the keys a loop would fold in
+  at each step, drawn before it in one vectorised call (threefry in a loop body costs a small
+  while loop per call on CPU, in the forward pass and again in a rematerialised backward)."""
+  fold = lambda k, n: jax.vmap(lambda i: jax.random.fold_in(k, i))(jnp.arange(n))
+  return jax.vmap(lambda k: fold(k, per_step))(fold(key, steps))
+
+
 def save_random_bits(prim, *_, **__) -> bool:
   """Remat policy for loop bodies: keep only random bits. Recomputing the rest in the backward
   pass beats storing a step's intermediates (GBs at the paper scale) on CPU, but dropout masks

@@ -17,7 +17,7 @@ import jax.numpy as jnp
 from cccjax.constants import ANGLE_FEAT_DIM, EOS, NUM_VIEWS, PAD, UNK
 from cccjax.models.layers import (FeatureDropout, LSTM, LSTMState, ModelConfig, SeqEncoder,
                                   SoftDotAttention, check_view_dim, rngs_for, save_random_bits,
-                                  zero_state)
+                                  step_keys, zero_state)
 
 
 class Decoded(NamedTuple):
@@ -153,16 +153,14 @@ class Speaker:
         raise ValueError("sampling or train=True decoding needs an rng")
       rng = jax.random.key(0)  # unused: greedy, no dropout
 
-    def body(carry, t):
+    def body(carry, keys):  # keys: (2,) this step's dropout and sampling keys
       lstm, prev, done = carry
-      key = jax.random.fold_in(rng, t)
-      lstm, logits = self.decode_step(params, lstm, prev, memory, mem_mask,
-                                      jax.random.fold_in(key, 0), train)
+      lstm, logits = self.decode_step(params, lstm, prev, memory, mem_mask, keys[0], train)
       logp_all = jax.nn.log_softmax(jnp.where(banned, -jnp.inf, logits), axis=-1)
       if greedy:
         tok = jnp.argmax(logp_all, axis=-1)
       else:
-        tok = jax.random.categorical(jax.random.fold_in(key, 1), logp_all, axis=-1)
+        tok = jax.random.categorical(keys[1], logp_all, axis=-1)
       tok = tok.astype(jnp.int32)
       valid = ~done
       logp = jnp.take_along_axis(logp_all, tok[:, None], axis=-1)[:, 0]
@@ -175,7 +173,7 @@ class Speaker:
     start = (self.init_carry(b), jnp.full((b,), self.bos, jnp.int32), jnp.zeros((b,), bool))
     # Choice (paper silent): a row that never emits EOS within max_len is not cut with a forced EOS.
     with jax.named_scope("speaker_decode"):  # names the ops in profiles
-      _, (toks, valid, logp, ent) = jax.lax.scan(body, start, jnp.arange(max_len - 1))
+      _, (toks, valid, logp, ent) = jax.lax.scan(body, start, step_keys(rng, max_len - 1, 2))
     toks, valid, logp, ent = (x.T for x in (toks, valid, logp, ent))  # time-major -> (B, Lmax-1)
     tokens = jnp.concatenate([jnp.full((b, 1), self.bos, jnp.int32), toks], axis=1)
     tok_mask = jnp.concatenate([jnp.ones((b, 1), bool), valid], axis=1)
