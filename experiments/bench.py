@@ -333,6 +333,38 @@ def bench_train(preset: str, scale: str, batch: int, steps: int, warmup: int,
               peak_rss_mb=peak_rss_mb(), **mem)
 
 
+def bench_seeds(preset: str, scale: str, batch: int, seeds: int, steps: int,
+                cache_dir: str) -> dict:
+  """Is vmapping a sweep's seeds faster than running them one after another? One step of
+  `seeds` stacked states (jax.vmap of train_step, the world shared) against one plain step."""
+  import jax
+  import jax.numpy as jnp
+  from cccjax import train
+  s = build_setup(preset, scale, batch, cache_dir)
+  cfg, world, agents = s["cfg"], s["world"], s["agents"]
+  step = train.make_train_step(cfg, agents)
+  states = [train.init_state(dataclasses.replace(cfg, seed=i), agents) for i in range(seeds)]
+  stacked = jax.tree.map(lambda *x: jnp.stack(x), *states)
+  rows = lambda b: jax.tree.map(lambda x: np.stack([x] * seeds), b)
+  many = jax.jit(jax.vmap(step, in_axes=(None, 0, 0, 0)), donate_argnums=(1,))
+  out = dict(kind="seeds", preset=preset, scale=scale, batch=cfg.batch_size, seeds=seeds)
+  for name, fn, state, lab, unl in (("one", step, s["state"], s["lab"], s["unl"]),
+                                    ("vmapped", many, stacked, rows(s["lab"]), rows(s["unl"]))):
+    t = time.perf_counter()
+    compiled = fn.lower(world, state, lab, unl).compile()
+    out[f"compile_{name}_s"] = time.perf_counter() - t
+    times = []
+    for _ in range(steps + 2):  # the first two are warm-up
+      t = time.perf_counter()
+      state, m = compiled(world, state, lab, unl)
+      jax.block_until_ready((state, m))
+      times.append(time.perf_counter() - t)
+    out[f"step_{name}_s"] = float(np.median(times[2:]))
+  out["speedup"] = seeds * out["step_one_s"] / out["step_vmapped_s"]
+  out["peak_rss_mb"] = peak_rss_mb()
+  return out
+
+
 def _eval_dataset(data_dir: str, feature_dim: int, cache_dir: str):
   """The real graphs and val_unseen, with random float16 features for the val_unseen scans only
   (drawn before any timing)."""
@@ -828,7 +860,8 @@ def run_child(spec: dict, timeout: float) -> dict:
 
 def child_main(spec: dict) -> int:
   what = spec.pop("what")
-  fn = dict(train=bench_train, eval=bench_eval, sim=bench_sim, matmul=None)[what]
+  fn = dict(train=bench_train, eval=bench_eval, sim=bench_sim, seeds=bench_seeds,
+            matmul=None)[what]
   if what == "matmul":
     row = dict(kind="matmul", matmul_gflops=matmul_rate() / 1e9, peak_rss_mb=peak_rss_mb())
   else:
@@ -841,7 +874,7 @@ def child_main(spec: dict) -> int:
 def _row_key(r: dict) -> tuple:
   kind = r.get("kind") or r.get("what")
   return (kind, r.get("preset") or r.get("follower"), r.get("scale"), r.get("batch"),
-          r.get("feature_dim"))
+          r.get("feature_dim"), r.get("seeds"))
 
 
 def _row_order(r: dict) -> tuple:
@@ -849,8 +882,8 @@ def _row_order(r: dict) -> tuple:
   scale = SCALES.index(r["scale"]) if r.get("scale") in SCALES else -1
   name = r.get("preset") or r.get("follower") or ""
   order = PRESETS.index(name) if name in PRESETS else 99
-  return (("matmul", "train", "eval", "sim").index(kind), scale, order, name, r.get("batch") or 0,
-          r.get("feature_dim") or 0)
+  return (("matmul", "train", "seeds", "eval", "sim").index(kind), scale, order, name,
+          r.get("batch") or 0, r.get("feature_dim") or 0)
 
 
 def machine_line(m: dict) -> str:
@@ -861,6 +894,19 @@ def machine_line(m: dict) -> str:
 
 def _f(v, fmt="{:.2f}"):
   return "n/a" if v is None else fmt.format(v)
+
+
+def _section(rows, kind, header, cells, names, footnote) -> list[str]:
+  """A markdown table of the rows of one kind (an error row keeps its names and the error)."""
+  sel = [r for r in rows if (r.get("kind") or r.get("what")) == kind]
+  if not sel:
+    return []
+  out = ["| " + " | ".join(header) + " |", "|---" * len(header) + "|"]
+  for r in sel:
+    row = names(r) + [f"error: {r['error'][:120]}"] if "error" in r else cells(r)
+    row += [""] * (len(header) - len(row))
+    out.append("| " + " | ".join(map(str, row)) + " |")
+  return out + ([""] + [footnote] if footnote else []) + [""]
 
 
 def tables(rows: list[dict], mach: dict, note: str) -> str:
@@ -898,31 +944,31 @@ def tables(rows: list[dict], mach: dict, note: str) -> str:
             " FLOP util = GFLOP / step / matmul rate measured in the same process."
             " retraces: compiles of train_step after its lower + compile (jax.monitoring), during the"
             " warm-up steps / during the timed steps.", ""]
-  ev = [r for r in rows if r.get("kind") == "eval" or r.get("what") == "eval"]
-  if ev:
-    out += ["| greedy eval | scale | batch | horizon | features | compile s | episodes/s |"
-            " val_unseen s | peak RSS MB |", "|---|---|---|---|---|---|---|---|---|"]
-    for r in ev:
-      if "error" in r:
-        out.append(f"| {r['follower']} | {r['scale']} | error: {r['error'][:120]} |" + " |" * 6)
-        continue
-      out.append(f"| {r['follower']} | {r['scale']} | {r['batch']} | {r['horizon']} |"
-                 f" {r['feature_dim'] or 'none'} | {r['compile_s']:.1f} |"
-                 f" {r['episodes_per_s']:.0f} | {r['split_s']:.1f} | {r['peak_rss_mb']:.0f} |")
-    out += ["", "Real R2R val_unseen graphs, random parameters, random float16 features"
-            " (val_unseen scans only).", ""]
-  sims = [r for r in rows if r.get("kind") == "sim" or r.get("what") == "sim"]
-  if sims:
-    out += ["| simulator | batch | steps | features | compile s | ms/step | env steps/s |"
-            " peak RSS MB |", "|---|---|---|---|---|---|---|---|"]
-    for r in sims:
-      if "error" in r:
-        out.append(f"| teacher | error: {r['error'][:120]} |" + " |" * 6)
-        continue
-      out.append(f"| teacher walk | {r['batch']} | {r['steps']} | {r['feature_dim'] or 'none'} |"
-                 f" {r['compile_s']:.2f} | {r['step_time_ms']:.3f} | {r['env_steps_per_s']:,.0f} |"
-                 f" {r['peak_rss_mb']:.0f} |")
-    out.append("")
+  out += _section(
+      rows, "seeds", ["seeds vmapped", "scale", "batch", "seeds", "compile s (one / vmapped)",
+                      "step s (one)", "step s (vmapped)", "speedup over one after another"],
+      lambda r: [r["preset"], r["scale"], r["batch"], r["seeds"],
+                 f"{r['compile_one_s']:.1f} / {r['compile_vmapped_s']:.1f}",
+                 f"{r['step_one_s']:.3f}", f"{r['step_vmapped_s']:.3f}", f"{r['speedup']:.2f}x"],
+      lambda r: [r["preset"], r["scale"]],
+      "speedup: seeds x (one seed's step) / (the vmapped step of all seeds); above 1, a sweep"
+      " would gain from vmapping its seeds.")
+  out += _section(
+      rows, "eval", ["greedy eval", "scale", "batch", "horizon", "features", "compile s",
+                     "episodes/s", "val_unseen s", "peak RSS MB"],
+      lambda r: [r["follower"], r["scale"], r["batch"], r["horizon"], r["feature_dim"] or "none",
+                 f"{r['compile_s']:.1f}", f"{r['episodes_per_s']:.0f}", f"{r['split_s']:.1f}",
+                 f"{r['peak_rss_mb']:.0f}"],
+      lambda r: [r["follower"], r["scale"]],
+      "Real R2R val_unseen graphs, random parameters, random float16 features (val_unseen scans"
+      " only).")
+  out += _section(
+      rows, "sim", ["simulator", "batch", "steps", "features", "compile s", "ms/step",
+                    "env steps/s", "peak RSS MB"],
+      lambda r: ["teacher walk", r["batch"], r["steps"], r["feature_dim"] or "none",
+                 f"{r['compile_s']:.2f}", f"{r['step_time_ms']:.3f}",
+                 f"{r['env_steps_per_s']:,.0f}", f"{r['peak_rss_mb']:.0f}"],
+      lambda r: ["teacher walk"], "")
   return "\n".join(out)
 
 
@@ -932,8 +978,9 @@ def parse_args(argv):
   p.add_argument("--presets", nargs="+", default=list(PRESETS))
   p.add_argument("--scales", nargs="+", default=list(SCALES), choices=("smoke", "cpu", "paper"))
   p.add_argument("--batches", nargs="+", type=int, default=list(BATCHES))
-  p.add_argument("--only", nargs="+", choices=("train", "eval", "sim"),
-                 default=["train", "eval", "sim"])
+  p.add_argument("--only", nargs="+", choices=("train", "seeds", "eval", "sim"),
+                 default=["train", "seeds", "eval", "sim"])
+  p.add_argument("--seeds", type=int, default=3, help="seeds stacked in the 'seeds' rows")
   p.add_argument("--steps", type=int, default=10, help="timed train steps (after --warmup)")
   p.add_argument("--warmup", type=int, default=2)
   p.add_argument("--step_budget_s", type=float, default=60.0,
@@ -985,6 +1032,9 @@ def main(argv=None) -> int:
     specs += [dict(what="train", preset=pr, scale=sc, batch=b, steps=args.steps,
                    warmup=args.warmup, step_budget_s=args.step_budget_s, cache_dir=args.cache_dir)
               for sc in args.scales for pr in args.presets for b in args.batches]
+  if "seeds" in args.only:  # at the cpu scale, the sweeps' scale
+    specs += [dict(what="seeds", preset=pr, scale="cpu", batch=32, seeds=args.seeds, steps=5,
+                   cache_dir=args.cache_dir) for pr in args.presets if pr in ("sf_base", "sf_ccc")]
   followers = []
   for pr in args.presets:
     f = {"rcm": "envdrop"}.get(pr.split("_")[0], pr.split("_")[0])
