@@ -915,7 +915,8 @@ def tables(rows: list[dict], mach: dict, note: str) -> str:
   if mm:
     out.append("Matmul rate (jitted 2048 x 2048 float32, best of 7): " +
                ", ".join(f"{r['matmul_gflops']:.0f}" for r in mm) + " GFLOP/s"
-               " (start and end of the run).")
+               " (at the start and end of each bench invocation; each train row divides by the"
+               " rate measured in its own process).")
     out.append("")
   train_rows = [r for r in rows if r.get("kind") == "train" or r.get("what") == "train"]
   if train_rows:
