@@ -48,8 +48,9 @@ def speaker_nll(logp, mask) -> jax.Array:
 
 
 def mean_logp(logp, mask):
-  """Per-episode log-likelihood normalised by length (per word / per step). Choice (paper
-  silent, REFERENCE B5): normalised log-probs, so long routes and instructions are not penalised."""
+  """Per-episode log-likelihood normalised by length (per word / per step): the cycle reward and
+  the scorer's loss. Choice (paper silent, REFERENCE B5): normalised, so that long routes and
+  instructions are not penalised."""
   return jnp.sum(logp * mask, axis=-1) / jnp.maximum(mask.sum(axis=-1), 1)
 
 
@@ -59,19 +60,32 @@ class CycleTerm(NamedTuple):
   score: jax.Array  # () the reward log P(original | sample), without gradient
 
 
-def cycle_term(score_logp, score_mask, sample_logp, sample_mask, baseline) -> CycleTerm:
+def cycle_term(score_logp, score_mask, sample_logp, sample_mask, baseline,
+               sample_scale=1.0) -> CycleTerm:
   """One episode's cycle-consistency term (supp. §1). For Δ^A_E: the speaker drew X̂ for A
   (sample), the follower scores log P(A|X̂) (score); for Δ^X_E the roles swap.
-  Scorer gradient: -∂ log P(orig | sample). Sampler gradient: -(log P(orig|sample) - b) ∂ log P(sample).
+  Scorer gradient: -∂ log P(orig | sample). Sampler gradient: -(log P(orig|sample) - b) ∂ log P(sample)
+  with log P(sample) the sequence's summed log-probability, as in supp. Eq. 11-12, divided by
+  `sample_scale` (a constant) only to keep the loss on the scale of the per-word losses.
   """
   score = mean_logp(score_logp, score_mask)
   reward = jax.lax.stop_gradient(score) - baseline
-  return CycleTerm(scorer=-score, sampler=-reward * mean_logp(sample_logp, sample_mask),
+  # Not the per-sample mean: dividing by the sample's own length favours short samples (a
+  # one-token EOS instruction gets the whole push), and the speaker collapsed to empty ones.
+  sample_logp = jnp.sum(sample_logp * sample_mask, axis=-1) / sample_scale
+  return CycleTerm(scorer=-score, sampler=-reward * sample_logp,
                    score=jax.lax.stop_gradient(score))
 
 
-# Over the batch: one implementation per episode, vmapped; callers vmap again over environments.
-batched_cycle_term = jax.vmap(cycle_term, in_axes=(0, 0, 0, 0, None))
+_vmapped_cycle_term = jax.vmap(cycle_term, in_axes=(0, 0, 0, 0, None, None))
+
+
+def batched_cycle_term(score_logp, score_mask, sample_logp, sample_mask, baseline) -> CycleTerm:
+  """`cycle_term` vmapped over the batch (callers vmap again over environments). The sampler's
+  scale is the batch's mean sample length: one constant for every episode of the batch."""
+  scale = jnp.maximum(jnp.mean(jnp.sum(sample_mask, axis=-1, dtype=jnp.float32)), 1.0)
+  return _vmapped_cycle_term(score_logp, score_mask, sample_logp, sample_mask, baseline,
+                             jax.lax.stop_gradient(scale))
 
 
 def update_baseline(baseline, count, scores, momentum: float = 0.9):

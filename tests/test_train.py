@@ -112,6 +112,21 @@ def test_cycle_estimators_match_exact_gradient():
   assert not np.allclose(g_exact[0], 0)
 
 
+def test_cycle_sampler_gradient_does_not_favour_short_samples():
+  """Every valid token of every sample gets the same weight -(reward)/scale, whatever that
+  sample's length: dividing by a sample's own length would push a one-token sample L times
+  harder than each token of an L-token one (the speaker then collapses to empty instructions)."""
+  lengths = jnp.array([1, 4, 7])
+  T = 8
+  mask = jnp.arange(T)[None] < lengths[:, None]
+  score = jnp.full((3, T), -1.0)
+  b = -1.5  # reward +0.5 for every sample
+  grad = jax.grad(lambda lp: losses.batched_cycle_term(score, mask, lp, mask, b).sampler.sum())(
+      jnp.zeros((3, T)))
+  scale = float(lengths.mean())
+  np.testing.assert_allclose(grad, np.where(mask, -0.5 / scale, 0.0), rtol=1e-6)
+
+
 def test_a2c_returns_by_hand():
   T, B = 3, 1
   ro = rollout.Rollout(
