@@ -134,7 +134,8 @@ def test_batches_split_in_order_over_the_devices(sharded_and_reference):
 def test_sharded_step_equals_one_device_step(sharded_and_reference, preset):
   """Same state, batches and keys: the random draws do not depend on the partitioning (the RBG
   bits of a batch-sharded draw are those of the unsharded one), so the two differ only in the
-  order of float32 sums (the gradient all-reduce adds partial sums): about 1e-6 relative.
+  order of float32 sums (the gradient all-reduce adds partial sums): about 1e-6 relative, and
+  up to about 1e-4 for small gradient elements, which are sums of many cancelling terms.
 
   Raw parameters are not compared: the exact gradient of a bias ahead of a softmax is zero,
   and Adam/RMSprop turn its rounding noise (~1e-9) into steps of about the learning rate that
@@ -149,7 +150,9 @@ def test_sharded_step_equals_one_device_step(sharded_and_reference, preset):
   for k in metrics + [k for k in a if k.startswith("baselines")]:
     np.testing.assert_allclose(b[k], a[k], rtol=1e-4, atol=1e-5, err_msg=k)
   for k in (k for k in a if k.startswith("opt_state")):
-    np.testing.assert_allclose(b[k], a[k], rtol=1e-4, atol=1e-7, err_msg=k)
+    # nu holds squared gradients: twice the gradient's relative rounding (1.4e-4 was seen).
+    rtol = 3e-4 if ".nu[" in k else 1e-4
+    np.testing.assert_allclose(b[k], a[k], rtol=rtol, atol=1e-7, err_msg=k)
   assert int(a["devices"]) == 1 and int(b["devices"]) == DEVICES
 
 
