@@ -72,8 +72,8 @@ def cycle_term(score_logp, score_mask, sample_logp, sample_mask, baseline,
   reward = jax.lax.stop_gradient(score) - baseline
   # Not the per-sample mean: dividing by the sample's own length favours short samples (a
   # one-token EOS instruction gets the whole push), and the speaker collapsed to empty ones.
-  sample_logp = jnp.sum(sample_logp * sample_mask, axis=-1) / sample_scale
-  return CycleTerm(scorer=-score, sampler=-reward * sample_logp,
+  logp_of_sample = jnp.sum(sample_logp * sample_mask, axis=-1) / sample_scale
+  return CycleTerm(scorer=-score, sampler=-reward * logp_of_sample,
                    score=jax.lax.stop_gradient(score))
 
 
