@@ -85,6 +85,10 @@ SCALE_SETTINGS: dict[str, Scale] = {
 }
 
 
+_CHOICES = dict(disc_loss=("bce", "difference"), creator_logit=("centred", "paper"),
+                prng_impl=("rbg", "threefry2x32", "unsafe_rbg"), instructions=("paired", "unrelated"))
+
+
 @dataclasses.dataclass(frozen=True)
 class Config:
   """Everything a run needs besides the data; serialised into the run directory."""
@@ -104,6 +108,7 @@ class Config:
   # Choice: L_l2 at 0.1; at 1 the creator replaced every view (λ -> 0) within a few hundred steps.
   w_l2: float = 0.1
   w_adv: float = 1.0
+  creator_logit: str = "centred"  # or "paper": λ's logit as Eq. 11 writes it (models/creator.py)
   w_disc: float = 1.0
   disc_loss: str = "bce"  # or "difference": the paper's d(V̄) - d(V) as written (losses.py)
   clip_norm: float = 40.0
@@ -115,6 +120,11 @@ class Config:
   # "unrelated": every episode's instruction is replaced by another episode's of the same split
   # (a grounding check: the follower must then fail).
   instructions: str = "paired"
+
+  def __post_init__(self):
+    for name, valid in _CHOICES.items():
+      if getattr(self, name) not in valid:
+        raise ValueError(f"config field {name}={getattr(self, name)!r}: expected one of {valid}")
 
   @property
   def rl(self) -> bool:

@@ -98,8 +98,11 @@ def build_config(args):
   from cccjax import config as config_lib
   if args.preset not in config_lib.PRESETS:
     raise UsageError(f"unknown preset {args.preset!r}; valid presets:\n{list_presets()}")
-  return config_lib.make_config(args.preset, args.scale, seed=args.seed, steps=args.steps,
-                                **_parse_overrides(args.set))
+  try:
+    return config_lib.make_config(args.preset, args.scale, seed=args.seed, steps=args.steps,
+                                  **_parse_overrides(args.set))
+  except (TypeError, ValueError) as e:  # a field of the wrong type or an unknown choice
+    raise UsageError(f"--set {' '.join(args.set)}: {e}") from None
 
 
 def resolve_data(args, cfg) -> dict:

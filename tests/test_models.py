@@ -483,6 +483,26 @@ def test_real_init():
   assert 0.2 < float(lam.min()) and float(lam.max()) < 0.8
 
 
+@pytest.mark.parametrize("logit", ["centred", "paper"])
+def test_lambda_logit_w3_ignores_a_push_on_every_view(logit):
+  # The task losses on Ē and L_ℓ2 push every λ of a panorama the same way. With the centred logit
+  # only its bias answers such a push; with Eq. 11's literal logit all of W3 does (and saturates).
+  c = make_creator(CFG, 5, lambda_logit=logit)
+  params = params_of(c)
+  params = {"params": {**params["params"], "w3": {"kernel": jnp.zeros_like(
+      params["params"]["w3"]["kernel"])}}}
+  pano, act, rm = route(5)
+  pano = jnp.abs(pano)  # ResNet-like: non-negative, so every view shares a mean direction
+  toks, tm = tokens_padded(8)
+  mean_lam = lambda p: jnp.mean(c.create(p, pano, act, rm, pano, toks, tm)[1])
+  g = fast_jit(jax.grad(mean_lam))(params)["params"]
+  g_w3 = float(jnp.abs(g["w3"]["kernel"]).max())
+  if logit == "centred":
+    assert g_w3 < 1e-6 and abs(float(g["lam_bias"])) > 0.1  # d mean σ(b) / db ≈ 0.25
+  else:
+    assert "lam_bias" not in g and g_w3 > 1e-3
+
+
 def test_mix_formula():
   f = 5
   pano, _, _ = route(f)

@@ -122,6 +122,8 @@ def test_bad_command_lines_exit_2(tmp_path, capsys):
   assert "directory not found" in capsys.readouterr().err
   assert run_cli.main(["--set", "bogus=1"]) == 2
   assert "FIELD one of" in capsys.readouterr().err
+  assert run_cli.main(["--set", "creator_logit=sigmoid"]) == 2
+  assert "creator_logit='sigmoid': expected one of ('centred', 'paper')" in capsys.readouterr().err
   assert run_cli.main(["--list"]) == 0
   listing = capsys.readouterr().out
   assert "Table 4" in listing and "Supp. Table 5" in listing and len(listing.splitlines()) == 17

@@ -89,10 +89,16 @@ def rebuild_action(cf_pano: jax.Array, act: jax.Array, act_view: jax.Array,
   return jnp.where(is_move[..., None], feat, 0.0)
 
 
+LAMBDA_LOGITS = ("centred", "paper")
+
+
 class CreatorModule(nn.Module):
   cfg: ModelConfig
   feat_dim: int  # F, visual dims per view
   use_reference: bool = True  # False: Table 4 "w/o reference environment"
+  # "paper": λ_k = sigmoid(u^T W3 v_k) as Eq. 11 writes it. "centred" (default): sigmoid(b + u^T W3
+  # (v_k - mean_j v_j)), so W3 only sees how views differ within a panorama; see `lambda_logits`.
+  lambda_logit: str = "centred"
 
   def setup(self):
     c = self.cfg
@@ -106,6 +112,24 @@ class CreatorModule(nn.Module):
     # so that λ starts near 0.5 instead of saturating on 2048-d features.
     self.w3 = nn.Dense(d, use_bias=False,
                        kernel_init=nn.initializers.normal((1.0 / (c.hidden * d)) ** 0.5))
+    if self.lambda_logit not in LAMBDA_LOGITS:
+      raise ValueError(f"unknown lambda_logit {self.lambda_logit!r}; expected {LAMBDA_LOGITS}")
+    if self.lambda_logit == "centred":
+      self.lam_bias = self.param("lam_bias", nn.initializers.zeros, ())
+
+  def lambda_logits(self, pano: jax.Array, u: jax.Array) -> jax.Array:
+    """Deviation from Eq. 11 by default (measured): with the literal u^T W3 v_k, a push on every λ
+    at once (the task losses on Ē up, L_ℓ2 down) moves all of W3 coherently, and under Adam the
+    logits passed ±17 within 100-200 steps at the cpu scale: every λ saturated at 1 (L_ℓ2 weight
+    0.1-0.5) or 0 (weight 1), with zero gradient afterwards. Centring the views per panorama makes
+    W3's gradient vanish for a view-uniform push, which a scalar bias takes instead, so W3 learns
+    only which views to keep."""
+    # pano: (B, T, 36, D); u: (B, H) -> (B, T, 36) logits
+    w = self.w3(u)
+    if self.lambda_logit == "paper":
+      return jnp.einsum("btkd,bd->btk", pano, w)
+    centred = pano - pano.mean(axis=2, keepdims=True)
+    return self.lam_bias + jnp.einsum("btkd,bd->btk", centred, w)
 
   def descriptor(self, pano: jax.Array, act: jax.Array, route_mask: jax.Array, tokens: jax.Array,
                  tok_mask: jax.Array, train: bool = False) -> jax.Array:
@@ -121,7 +145,7 @@ class CreatorModule(nn.Module):
     # pano, ref_pano: (B, T, 36, D); act: (B, T, D); route_mask: (B, T) bool -> cf_pano, lam (B, T, 36)
     check_view_dim(pano, self.feat_dim, "pano")
     u = self.descriptor(pano, act, route_mask, tokens, tok_mask, train)
-    lam = jax.nn.sigmoid(jnp.einsum("btkd,bd->btk", pano, self.w3(u)))
+    lam = jax.nn.sigmoid(self.lambda_logits(pano, u))
     ref = ref_pano if self.use_reference else None
     return mix(pano, ref, lam, self.feat_dim), lam
 
@@ -204,8 +228,9 @@ class Discriminator:
     return jax.nn.sigmoid(self.logits(params, pano, act, route_mask, tokens, tok_mask, rng, train))
 
 
-def make_creator(cfg: ModelConfig, feat_dim: int, use_reference: bool = True) -> Creator:
-  return Creator(CreatorModule(cfg, feat_dim, use_reference))
+def make_creator(cfg: ModelConfig, feat_dim: int, use_reference: bool = True,
+                 lambda_logit: str = "centred") -> Creator:
+  return Creator(CreatorModule(cfg, feat_dim, use_reference, lambda_logit))
 
 
 def make_discriminator(cfg: ModelConfig, feat_dim: int) -> Discriminator:
