@@ -105,8 +105,7 @@ class Config:
   il_weight_aug: float = 1.0  # BT augmentation (EnvDrop: 0.6 with rcm)
   w_cycle: float = 1.0
   w_cf_task: float = 1.0
-  # Choice: L_l2 at 0.1; at 1 the creator replaced every view (λ -> 0) within a few hundred steps.
-  w_l2: float = 0.1
+  w_l2: float = 1.0  # Eq. 12's weight (0.1 and 1 gave the same λ at the cpu scale)
   w_adv: float = 1.0
   creator_logit: str = "centred"  # or "paper": λ's logit as Eq. 11 writes it (models/creator.py)
   w_disc: float = 1.0
