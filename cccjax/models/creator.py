@@ -107,11 +107,12 @@ class CreatorModule(nn.Module):
     # Choice (paper silent): the descriptor LSTM starts from the instruction summary and reads the
     # max-pooled panorama, the full action feature and an attended instruction vector at each step.
     self.route = _RouteLSTM(c.hidden, view_attention=False)
-    d = self.feat_dim + ANGLE_FEAT_DIM
-    # Choice (paper silent): λ reads the full view (visual + angle); W3 starts at variance 1/(H·D)
-    # so that λ starts near 0.5 instead of saturating on 2048-d features.
+    # Choice: the centred λ reads the visual dims of v_k only (Eq. 11's "embedding of a visual
+    # element"); with the angle dims too, it learned to replace every downward view whatever it
+    # showed. W3 starts at variance 1/(H·D), so λ starts near 0.5 on 2048-d features.
+    d = self.feat_dim + (ANGLE_FEAT_DIM if self.lambda_logit == "paper" else 0)
     self.w3 = nn.Dense(d, use_bias=False,
-                       kernel_init=nn.initializers.normal((1.0 / (c.hidden * d)) ** 0.5))
+                       kernel_init=nn.initializers.normal((1.0 / (c.hidden * max(d, 1))) ** 0.5))
     if self.lambda_logit not in LAMBDA_LOGITS:
       raise ValueError(f"unknown lambda_logit {self.lambda_logit!r}; expected {LAMBDA_LOGITS}")
     if self.lambda_logit == "centred":
@@ -128,7 +129,8 @@ class CreatorModule(nn.Module):
     w = self.w3(u)
     if self.lambda_logit == "paper":
       return jnp.einsum("btkd,bd->btk", pano, w)
-    centred = pano - pano.mean(axis=2, keepdims=True)
+    vis = pano[..., :self.feat_dim]
+    centred = vis - vis.mean(axis=2, keepdims=True)
     return self.lam_bias + jnp.einsum("btkd,bd->btk", centred, w)
 
   def descriptor(self, pano: jax.Array, act: jax.Array, route_mask: jax.Array, tokens: jax.Array,
