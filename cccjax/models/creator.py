@@ -4,6 +4,7 @@ Creator, per route step t and view k (only the visual F dims are mixed; the angl
   u = h^c_T,  h^c_t = LSTM^c([V_t, a_t, X_t], h^c_{t-1})              (Eq. 10)
   q_k = softmax_j(v^r_j . v_k),  g_k = sum_j q_kj v^r_j                (Eq. 11, j over V^r_t's 36 views)
   λ_k = sigmoid(u^T W3 v_k),  v̄_k = λ_k v_k + (1 - λ_k) g_k
+  (by default λ_k = sigmoid(b + u^T W3 (v_k - mean_j v_j)) on the visual dims: `lambda_logits`)
 V^r_t is the panorama of another episode at the same step t, chosen by the caller (REFERENCE A6).
 λ and cf_pano are computed at every step; losses must mask them with route_mask.
 """
