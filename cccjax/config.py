@@ -105,7 +105,7 @@ class Config:
   il_weight_aug: float = 1.0  # BT augmentation (EnvDrop: 0.6 with rcm)
   w_cycle: float = 1.0
   w_cf_task: float = 1.0
-  w_l2: float = 1.0  # Eq. 12's weight (0.1 and 1 gave the same λ at the cpu scale)
+  w_l2: float = 1.0  # Eq. 12's weight
   w_adv: float = 1.0
   creator_logit: str = "centred"  # or "paper": λ's logit as Eq. 11 writes it (models/creator.py)
   w_disc: float = 1.0
