@@ -10,6 +10,8 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Mapping
 
+from cccjax.constants import LAMBDA_LOGITS
+
 FOLLOWERS = ("seq2seq", "sf", "rcm")
 SCALES = ("smoke", "cpu", "paper")
 
@@ -85,7 +87,7 @@ SCALE_SETTINGS: dict[str, Scale] = {
 }
 
 
-_CHOICES = dict(disc_loss=("bce", "difference"), creator_logit=("centred", "paper"),
+_CHOICES = dict(disc_loss=("bce", "difference"), creator_logit=LAMBDA_LOGITS,
                 prng_impl=("rbg", "threefry2x32", "unsafe_rbg"), instructions=("paired", "unrelated"))
 
 

@@ -18,6 +18,9 @@ HALF_HFOV = math.radians(40.0)
 
 ANGLE_FEAT_DIM = 128  # [sin h, cos h, sin e, cos e] interleaved, repeated 32 times.
 
+# The creator's λ logit: "centred" (the default, models/creator.py) or "paper" (Eq. 11 as written).
+LAMBDA_LOGITS = ("centred", "paper")
+
 # Vocabulary specials: PAD/UNK/EOS are the first lines of the R2R vocab files; BOS is appended.
 PAD = 0
 UNK = 1

@@ -17,7 +17,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from cccjax.constants import ANGLE_FEAT_DIM, EOS, NUM_VIEWS, PAD
+from cccjax.constants import ANGLE_FEAT_DIM, EOS, LAMBDA_LOGITS, NUM_VIEWS, PAD
 from cccjax.models.layers import (LSTM, LSTMState, ModelConfig, SeqEncoder, SoftDotAttention,
                                   check_view_dim, masked_max, rngs_for)
 
@@ -90,9 +90,6 @@ def rebuild_action(cf_pano: jax.Array, act: jax.Array, act_view: jax.Array,
   return jnp.where(is_move[..., None], feat, 0.0)
 
 
-LAMBDA_LOGITS = ("centred", "paper")
-
-
 class CreatorModule(nn.Module):
   cfg: ModelConfig
   feat_dim: int  # F, visual dims per view
@@ -102,6 +99,8 @@ class CreatorModule(nn.Module):
   lambda_logit: str = "centred"
 
   def setup(self):
+    if self.lambda_logit not in LAMBDA_LOGITS:
+      raise ValueError(f"unknown lambda_logit {self.lambda_logit!r}; expected {LAMBDA_LOGITS}")
     c = self.cfg
     self.text = _Instruction(c)
     self.drop = nn.Dropout(c.dropout)
@@ -114,8 +113,6 @@ class CreatorModule(nn.Module):
     d = self.feat_dim + (ANGLE_FEAT_DIM if self.lambda_logit == "paper" else 0)
     self.w3 = nn.Dense(d, use_bias=False,
                        kernel_init=nn.initializers.normal((1.0 / (c.hidden * max(d, 1))) ** 0.5))
-    if self.lambda_logit not in LAMBDA_LOGITS:
-      raise ValueError(f"unknown lambda_logit {self.lambda_logit!r}; expected {LAMBDA_LOGITS}")
     if self.lambda_logit == "centred":
       self.lam_bias = self.param("lam_bias", nn.initializers.zeros, ())
 
