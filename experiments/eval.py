@@ -78,33 +78,42 @@ def run_agent(ds: dataset_lib.Dataset, split: str, agent: str, seed: int, out: s
   return metrics.summarize(per_episode_metrics(ds, split, walk.nodes, walk.valid))
 
 
-def evaluate_run(args) -> dict:
-  """Rebuilds the agents of a run directory and evaluates them on one split."""
+def restore_run(run: str, splits, which: str = "best", data_dir: str | None = None,
+                features: str | None = None, cache_dir: str = DEFAULT_CACHE):
+  """(cfg, ds, agents, state, root) rebuilt from a run directory alone: its config.json and
+  the `which` checkpoint ("best" falls back to "latest" when no best was saved)."""
   from cccjax import checkpoint, config as config_lib, train
-  path = os.path.join(args.run, "config.json")
+  path = os.path.join(run, "config.json")
   if not os.path.exists(path):
-    raise UsageError(f"--run {args.run}: not a run directory (no config.json)")
+    raise UsageError(f"--run {run}: not a run directory (no config.json)")
   with open(path) as f:
     record = json.load(f)
   cfg = config_lib.Config.from_json(record["config"])
-  root = args.data_dir or record["data"]["root"]
-  features = args.features or record["data"]["features"]
-  ds = dataset_lib.load_dataset(root, splits=["train", args.split], features=features,
-                                cache_dir=args.cache_dir)
+  root = data_dir or record["data"]["root"]
+  features = features or record["data"]["features"]
+  ds = dataset_lib.load_dataset(root, splits=list(dict.fromkeys(["train", *splits])),
+                                features=features, cache_dir=cache_dir)
   if ds.feature_dim != record["feature_dim"]:
     raise UsageError(f"features of dimension {ds.feature_dim}, but the run was trained with"
                      f" {record['feature_dim']} (--features {features})")
   agents = train.make_agents(cfg, len(ds.vocab), ds.feature_dim)
   like = train.init_state(cfg, agents)
   state = None
-  for name in ((args.checkpoint, "latest") if args.checkpoint == "best" else ("latest",)):
-    d = os.path.join(args.run, "ckpt_best" if name == "best" else "ckpt")
+  for name in ((which, "latest") if which == "best" else ("latest",)):
+    d = os.path.join(run, "ckpt_best" if name == "best" else "ckpt")
     if os.path.isdir(d):
       state = checkpoint.Checkpoints(d).restore(like)
     if state is not None:
       break
   if state is None:
-    raise UsageError(f"--run {args.run}: no restorable checkpoint")
+    raise UsageError(f"--run {run}: no restorable checkpoint")
+  return cfg, ds, agents, state, root
+
+
+def evaluate_run(args) -> dict:
+  """Rebuilds the agents of a run directory and evaluates them on one split."""
+  cfg, ds, agents, state, root = restore_run(args.run, [args.split], args.checkpoint,
+                                             args.data_dir, args.features, args.cache_dir)
   world = sim.make_world(ds.graphs(), ds.features)
   eps = ds.splits[args.split]
   s = cfg.s

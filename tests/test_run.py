@@ -96,6 +96,26 @@ def test_eval_rebuilds_agents_from_the_run_directory(uninterrupted, tmp_path, ca
     assert m2[k] == pytest.approx(m[k], rel=1e-5)
 
 
+def test_creator_probe_splits_the_push_on_lambda_by_term(uninterrupted, tmp_path, capsys):
+  from experiments import creator_probe
+  ref, base = uninterrupted
+  out = tmp_path / "probe.json"
+  assert creator_probe.main(["--run", str(ref), "--batches", "1", "--out", str(out),
+                             "--cache_dir", str(base / "cache")]) == 0
+  r = json.loads(out.read_text())
+  printed = capsys.readouterr().out
+  # sf_ccc: the task and cycle terms on the counterfactual scene, L_l2 and L_adv all reach λ.
+  assert {"cf_il", "cf_nll", "cf_cyc_a_follower", "cf_cyc_a_speaker", "cf_cyc_x_follower",
+          "cf_cyc_x_speaker", "creator_l2", "creator_adv", "loss"} <= set(r["pushes"])
+  # The weights mirror train.make_loss: the weighted terms add up to the whole loss's push.
+  assert r["scale"] > 0 and r["residual"] <= 1e-4 * r["scale"]
+  assert r["pushes"]["creator_l2"]["mean"] < 0  # L_l2 only ever asks to replace
+  assert r["pushes"]["cf_il"]["landmark"] is not None and 0 <= r["pushes"]["cf_il"]["auc"] <= 1
+  assert "| creator_l2 | " in printed and "max |difference|" in printed
+  assert creator_probe.main(["--run", str(tmp_path)]) == 2
+  assert "not a run directory" in capsys.readouterr().err
+
+
 def test_run_directory_of_another_preset_is_refused(uninterrupted, tiny_world_dir, capsys):
   ref, base = uninterrupted
   before = (ref / "metrics.jsonl").read_text()
