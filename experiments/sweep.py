@@ -4,7 +4,8 @@ Each (preset, seed) is an ordinary run directory under --out (so an interrupted 
 run by run, and a finished run is not trained again). The sweep writes `sweep.csv` (one row per
 run) and `sweep.md` (mean ± std per preset and metric). `--check-repeat` trains the first
 (preset, seed) a second time in a fresh directory and fails unless every metric is identical.
-`--presets table4` (or a list) runs a paper table.
+`--presets table4` (or a list) runs a paper table. `--collect` trains nothing: it tabulates the
+runs under --out that have finished and names the ones that have not.
 """
 
 from __future__ import annotations
@@ -34,6 +35,8 @@ def parse_args(argv):
   p.add_argument("--split", default="val_unseen")
   p.add_argument("--out", default=os.path.join("runs", "sweep"))
   p.add_argument("--check-repeat", dest="check_repeat", action="store_true")
+  p.add_argument("--collect", action="store_true",
+                 help="tabulate the finished runs under --out; train nothing")
   p.add_argument("--data_dir")
   p.add_argument("--cache_dir", default=run_cli.DEFAULT_CACHE)
   return p.parse_args(argv)
@@ -68,20 +71,22 @@ def train_one(args, preset: str, seed: int, workdir: str) -> dict:
 
 def row_of(results: dict, split: str) -> dict:
   r = results["splits"][split]
+  creator = results.get("creator") or {}  # λ against the landmark views (synthetic world)
   return {**{k: r["follower"][k] for k in FOLLOWER},
-          **{f"speaker_{k}": r["speaker"][k] for k in SPEAKER}}
+          **{f"speaker_{k}": r["speaker"][k] for k in SPEAKER},
+          "creator_auc": creator.get("auc")}
 
 
 def summary_table(rows: list[dict], split: str) -> str:
-  keys = list(FOLLOWER) + [f"speaker_{k}" for k in SPEAKER]
+  keys = list(FOLLOWER) + [f"speaker_{k}" for k in SPEAKER] + ["creator_auc"]
   lines = [f"{split}, mean ± std over seeds", "",
            "| preset | seeds | " + " | ".join(keys) + " |", "|---" * (len(keys) + 2) + "|"]
   for preset in dict.fromkeys(r["preset"] for r in rows):
     sel = [r for r in rows if r["preset"] == preset]
     cells = []
     for k in keys:
-      v = np.array([r[k] for r in sel], float)
-      cells.append(f"{v.mean():.3f} ± {v.std():.3f}")
+      v = np.array([r[k] for r in sel if r[k] is not None], float)
+      cells.append(f"{v.mean():.3f} ± {v.std():.3f}" if len(v) else "n/a")
     lines.append(f"| {preset} | {len(sel)} | " + " | ".join(cells) + " |")
   return "\n".join(lines)
 
@@ -89,17 +94,26 @@ def summary_table(rows: list[dict], split: str) -> str:
 def main(argv=None) -> int:
   args = parse_args(argv)
   os.makedirs(args.out, exist_ok=True)
-  rows = []
+  rows, missing = [], []
   for preset in presets_of(args):
     for seed in args.seeds:
-      res = train_one(args, preset, seed, os.path.join(args.out, f"{preset}-seed{seed}"))
+      workdir = os.path.join(args.out, f"{preset}-seed{seed}")
+      if args.collect and not os.path.exists(os.path.join(workdir, "results.json")):
+        missing.append(f"{preset} seed {seed}")
+        continue
+      res = train_one(args, preset, seed, workdir)
       rows.append(dict(preset=preset, seed=seed, **row_of(res, args.split)))
+  if not rows:
+    print(f"error: no finished run under {args.out}", file=sys.stderr)
+    return 2
   with open(os.path.join(args.out, "sweep.csv"), "w", newline="") as f:
     w = csv.DictWriter(f, fieldnames=list(rows[0]))
     w.writeheader()
     w.writerows(rows)
   table = summary_table(rows, args.split)
-  if args.check_repeat:
+  if missing:
+    table += "\n\nNot finished: " + ", ".join(missing) + "."
+  if args.check_repeat and not args.collect:
     preset, seed = rows[0]["preset"], rows[0]["seed"]
     again_dir = os.path.join(args.out, f"{preset}-seed{seed}-repeat")
     shutil.rmtree(again_dir, ignore_errors=True)

@@ -18,3 +18,11 @@ def test_sweep_over_seeds_with_repeat_check(tiny_world_dir, tmp_path, capsys):
   assert "trained twice gives identical metrics" in table
   # Different seeds are different runs.
   assert rows[0] != rows[1]
+  # --collect trains nothing: the same table from the finished runs, and the others named.
+  assert sweep.main(["--preset", "sf_base", "--seeds", "0", "1", "5", "--out", str(out),
+                     "--collect"]) == 0
+  collected = (out / "sweep.md").read_text()
+  assert collected.split("\n\nNot finished")[0] == table.split("\n\nReproducibility")[0]
+  assert "Not finished: sf_base seed 5." in collected and not (out / "sf_base-seed5").exists()
+  assert sweep.main(["--preset", "sf_ccc", "--out", str(out), "--collect"]) == 2
+  assert "no finished run" in capsys.readouterr().err
