@@ -86,7 +86,8 @@ def summary_table(rows: list[dict], split: str) -> str:
     cells = []
     for k in keys:
       v = np.array([r[k] for r in sel if r[k] is not None], float)
-      cells.append(f"{v.mean():.3f} ± {v.std():.3f}" if len(v) else "n/a")
+      cells.append("n/a" if not len(v) else f"{v[0]:.3f}" if len(v) == 1 else
+                   f"{v.mean():.3f} ± {v.std():.3f}")
     lines.append(f"| {preset} | {len(sel)} | " + " | ".join(cells) + " |")
   return "\n".join(lines)
 
