@@ -56,8 +56,9 @@ def term_weights(cfg) -> dict[str, float]:
 
 
 def make_pushes(cfg, agents, world, route_len: int, batch_size: int):
-  """-> (names, fn(params, baselines, lab, unl, key) -> (values (N,), pushes (N+1, B, T, 36))):
-  the push of each weighted term, then of the whole loss as the last row."""
+  """-> (names_for(params, baselines, lab, unl, key) -> the weighted terms this method has,
+  fn(params, baselines, lab, unl, key, names) -> (values (N,), pushes (N+1, B, T, 36))): the push
+  of each term in `names`, then of the whole loss as the last row; `fn` is jitted once."""
   from cccjax import train
   if not cfg.method.counterfactual:
     raise UsageError(f"preset {cfg.preset!r} has no creator (method {cfg.method.name!r})")
@@ -88,6 +89,8 @@ def probe(run: str, batches: int = 4, which: str = "latest", cache_dir: str = DE
   from cccjax import evaluate, rollout, sim
   from cccjax.data import r2r
   from experiments.run import batch_indices
+  if batches < 1:
+    raise UsageError(f"--batches {batches}: expected at least 1")
   cfg, ds, agents, state, root = restore_run(run, [], which, cache_dir=cache_dir)
   world = sim.make_world(ds.graphs(), ds.features)
   eps = ds.splits["train"]
@@ -117,9 +120,9 @@ def probe(run: str, batches: int = 4, which: str = "latest", cache_dir: str = DE
     with open(path) as f:
       marks = json.load(f)
     truth = [marks[eps.instr_ids[j].rsplit("_", 1)[0]]["views"] for ix in idx for j in ix]
-  rows = {}
+  rows, weights = {}, term_weights(cfg)
   for n, p in zip(names + ("loss",), push):
-    row = dict(weight=term_weights(cfg).get(n, 1.0), mean=float(p[valid].mean()),
+    row = dict(weight=weights.get(n, 1.0), mean=float(p[valid].mean()),
                mean_abs=float(np.abs(p[valid]).mean()))
     if truth is not None:
       s = evaluate.keep_scores(p, mask, truth)
