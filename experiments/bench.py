@@ -288,6 +288,7 @@ def bench_train(preset: str, scale: str, batch: int, steps: int, warmup: int,
   counts = model_flops(lambda: train.make_train_step(cfg, s["agents"]), *args)
   executed = jaxpr_flops(jax.make_jaxpr(step)(*args))
   rate = matmul_rate()
+  train.release_host_memory()  # as the run's step does after compiling
 
   counter.active = True  # every call below should reuse the program compiled above
   times = []
