@@ -22,7 +22,18 @@ def _to_tree(state: TrainState) -> dict:
               baselines=state.baselines, key=jax.random.key_data(state.key))
 
 
+def _drop_empty(tree: dict) -> dict:
+  # orbax refuses zero-size arrays (the creator's visual weights when there are no visual
+  # features); they hold no data, so they are left out and taken from the template on restore.
+  return jax.tree.map(lambda x: None if x.size == 0 else x, tree)
+
+
+def _fill_empty(tree: dict, like: dict) -> dict:
+  return jax.tree.map(lambda x, y: y if x is None else x, tree, like, is_leaf=lambda x: x is None)
+
+
 def _from_tree(tree: dict, like: TrainState) -> TrainState:
+  tree = _fill_empty(tree, _to_tree(like))
   impl = jax.random.key_impl(like.key)
   return TrainState(step=tree["step"], params=tree["params"], opt_state=tree["opt_state"],
                     baselines=tree["baselines"], key=jax.random.wrap_key_data(tree["key"], impl=impl))
@@ -40,12 +51,12 @@ class Checkpoints:
 
   def save(self, state: TrainState, step: int | None = None) -> None:
     step = int(state.step) if step is None else step
-    self.manager.save(step, args=ocp.args.StandardSave(_to_tree(state)), force=True)
+    self.manager.save(step, args=ocp.args.StandardSave(_drop_empty(_to_tree(state))), force=True)
     self.manager.wait_until_finished()
 
   def restore(self, like: TrainState, step: int | None = None) -> TrainState | None:
     """The newest restorable checkpoint (or `step`), shaped like `like`; None if there is none."""
-    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _to_tree(like))
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _drop_empty(_to_tree(like)))
     candidates = [step] if step is not None else self.steps()[::-1]
     for s in candidates:
       try:

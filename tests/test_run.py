@@ -134,6 +134,23 @@ def test_features_of_another_dimension_are_refused(uninterrupted, tmp_path, caps
   assert rc == 2 and "features of dimension 0" in capsys.readouterr().err
 
 
+def test_real_r2r_without_features_trains_checkpoints_and_evaluates(r2r_dir, tmp_path):
+  # Angle features only: the creator's visual weights have zero size, which orbax cannot store.
+  run = tmp_path / "r2r"
+  rc = run_cli.main(["--preset", "sf_base", "--scale", "smoke", "--steps", "4", "--data", "r2r",
+                     "--data_dir", r2r_dir, "--features", "none", "--workdir", str(run),
+                     "--cache_dir", str(tmp_path / "cache"), "--no-progress"])
+  assert rc == 0
+  assert sorted(int(p.name) for p in (run / "ckpt").iterdir() if p.name.isdigit()) == [3, 4]
+  results = json.loads((run / "results.json").read_text())
+  assert results["splits"]["val_unseen"]["follower"]["n"] == 2349  # R2R val_unseen instructions
+  rc = eval_cli.main(["--run", str(run), "--checkpoint", "latest", "--split", "val_seen",
+                      "--metrics-out", str(tmp_path / "m.json"), "--cache_dir",
+                      str(tmp_path / "cache")])
+  assert rc == 0
+  assert json.loads((tmp_path / "m.json").read_text())["sr"] >= 0.0
+
+
 def test_bad_command_lines_exit_2(tmp_path, capsys):
   assert run_cli.main(["--preset", "nope"]) == 2
   err = capsys.readouterr().err
