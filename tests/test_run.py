@@ -148,7 +148,11 @@ def test_real_r2r_without_features_trains_checkpoints_and_evaluates(r2r_dir, tmp
                       "--metrics-out", str(tmp_path / "m.json"), "--cache_dir",
                       str(tmp_path / "cache")])
   assert rc == 0
-  assert json.loads((tmp_path / "m.json").read_text())["sr"] >= 0.0
+  # The restored final checkpoint (its zero-size leaves from the template) scores as the run did.
+  rebuilt = json.loads((tmp_path / "m.json").read_text())
+  final = results["splits"]["val_seen"]["follower"]
+  for k in ("sr", "spl", "ne", "tl"):
+    assert rebuilt[k] == pytest.approx(final[k]), k
 
 
 def test_bad_command_lines_exit_2(tmp_path, capsys):
