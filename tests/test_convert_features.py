@@ -307,6 +307,32 @@ def test_real_graph_of_one_scan(tmp_path, capsys, r2r_dir):
   assert rc == 2 and f"{scan}/{excluded} (not an included viewpoint" in err
 
 
+def test_converted_store_of_every_real_scan_trains_a_run(tmp_path, capsys, r2r_dir):
+  # The paper setting in small: a TSV for every included viewpoint of the 90 real scans (dim 8
+  # instead of 2048), converted, then a smoke-scale run that reads it with --features.
+  from experiments import run as run_cli
+  real = os.path.join(r2r_dir, "connectivity")
+  keys = []
+  for name in sorted(os.listdir(real)):
+    if name.endswith("_connectivity.json"):
+      with open(os.path.join(real, name)) as f:
+        scan = name[:-len("_connectivity.json")]
+        keys += [(scan, r["image_id"]) for r in json.load(f) if r["included"]]
+  tsv, _ = _coverage_tsv(tmp_path, keys)
+  store = str(tmp_path / "features")
+  rc, _, err = convert(capsys, "--tsv", tsv, "--out", store, "--dim", "8", "--connectivity", real)
+  assert rc == 0, err
+  run = tmp_path / "run"
+  rc = run_cli.main(["--preset", "sf_base", "--scale", "smoke", "--steps", "3", "--data", "r2r",
+                     "--data_dir", r2r_dir, "--features", store, "--workdir", str(run),
+                     "--cache_dir", str(tmp_path / "cache"), "--no-progress"])
+  assert rc == 0
+  record = json.loads((run / "config.json").read_text())
+  assert record["feature_dim"] == 8 and record["data"]["features"] == store
+  results = json.loads((run / "results.json").read_text())
+  assert results["splits"]["val_unseen"]["follower"]["n"] == 2349
+
+
 # --- output safety ----------------------------------------------------------------------------
 
 def test_existing_store_needs_overwrite(small, capsys):
