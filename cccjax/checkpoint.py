@@ -33,7 +33,6 @@ def _fill_empty(tree: dict, like: dict) -> dict:
 
 
 def _from_tree(tree: dict, like: TrainState) -> TrainState:
-  tree = _fill_empty(tree, _to_tree(like))
   impl = jax.random.key_impl(like.key)
   return TrainState(step=tree["step"], params=tree["params"], opt_state=tree["opt_state"],
                     baselines=tree["baselines"], key=jax.random.wrap_key_data(tree["key"], impl=impl))
@@ -56,12 +55,13 @@ class Checkpoints:
 
   def restore(self, like: TrainState, step: int | None = None) -> TrainState | None:
     """The newest restorable checkpoint (or `step`), shaped like `like`; None if there is none."""
-    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _drop_empty(_to_tree(like)))
+    template = _to_tree(like)
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _drop_empty(template))
     candidates = [step] if step is not None else self.steps()[::-1]
     for s in candidates:
       try:
         tree = self.manager.restore(s, args=ocp.args.StandardRestore(abstract))
-        return _from_tree(tree, like)
+        return _from_tree(_fill_empty(tree, template), like)
       except Exception as err:  # noqa: BLE001 - any unreadable checkpoint falls back
         warnings.warn(f"{self.directory}: checkpoint {s} could not be restored ({type(err).__name__}:"
                       f" {err}); falling back to the previous one")
