@@ -1,6 +1,7 @@
 """Jitted rollouts: routes along paths (speaker/creator input) and follower rollouts.
 
-Follower rollouts are fixed-horizon `lax.scan`s with a done mask, in three modes: `teacher`
+Follower rollouts are fixed-horizon `lax.scan`s with a done mask that skip their steps once every
+episode has stopped (`layers.skip_step`; outputs as if they had run), in three modes: `teacher`
 (teacher forcing: the teacher's action is taken and scored, for IL and for scoring log P(A|X)),
 `sample` and `greedy`. Outputs are time-major. A `Scene` overrides the visual features of some
 viewpoints: that is how a counterfactual environment is presented to every rollout, so factual
@@ -17,7 +18,7 @@ import jax.numpy as jnp
 from cccjax import sim
 from cccjax.constants import LOW_STOP, NUM_VIEWS
 from cccjax.models.follower import LOW_START, Follower, LowObs
-from cccjax.models.layers import save_random_bits, step_keys
+from cccjax.models.layers import save_random_bits, skip_step, step_keys
 
 MODES = ("teacher", "sample", "greedy")
 
@@ -137,17 +138,21 @@ def _entropy(logp, mask):
 
 def follow(follower: Follower, params, world: sim.World, batch: dict, tokens, tok_mask, key,
            mode: str, horizon: int, scene: Scene | None = None, env_mask=None,
-           train: bool = True, python_loop: bool = False) -> Rollout:
-  """Runs the follower on instructions `tokens` from each episode's start for `horizon` steps."""
+           train: bool = True, python_loop: bool = False, early_exit: bool = True,
+           axis_name: str | None = None) -> Rollout:
+  """Runs the follower on instructions `tokens` from each episode's start for `horizon` steps;
+  with `early_exit` the steps after every episode has stopped do no work (the same outputs as
+  with `early_exit=False`, which computes every step, bit for bit).
+  axis_name: the name of a vmap this rollout runs under (`layers.skip_step`)."""
   if mode not in MODES:
     raise ValueError(f"unknown rollout mode {mode!r}; expected one of {MODES}")
   with jax.named_scope(f"follow_{mode}"):  # names the ops in profiles
     return _follow(follower, params, world, batch, tokens, tok_mask, key, mode, horizon, scene,
-                   env_mask, train, python_loop)
+                   env_mask, train, python_loop, early_exit, axis_name)
 
 
 def _follow(follower, params, world, batch, tokens, tok_mask, key, mode, horizon, scene,
-            env_mask, train, python_loop) -> Rollout:
+            env_mask, train, python_loop, early_exit, axis_name) -> Rollout:
   low = follower.low_level
   K = world.graphs.num_slots
   stop = LOW_STOP if low else K
@@ -183,16 +188,32 @@ def _follow(follower, params, world, batch, tokens, tok_mask, key, mode, horizon
       new = sim.step(world, st, action)
       reward = sim.reward(world, st, new, action)
     logp = jnp.take_along_axis(logp_all, action[:, None], 1)[:, 0]
-    out = (action, jnp.where(running, logp, 0.0), jnp.where(running, _entropy(logp_all, mask), 0.0),
-           value, reward, running, new.node, new.view, running & (action != stop))
+    # Finished episodes record STOP and zeros, so that a step where all are finished can be
+    # skipped (`finished`) without changing any output.
+    out = (jnp.where(running, action, stop), jnp.where(running, logp, 0.0),
+           jnp.where(running, _entropy(logp_all, mask), 0.0), jnp.where(running, value, 0.0),
+           reward, running, new.node, new.view, running & (action != stop))
     return (new, fs, action), out
+
+  def finished(carry, keys):  # what `body` returns once every episode has stopped
+    st = carry[0]
+    zero, no = jnp.zeros((B,), jnp.float32), jnp.zeros((B,), bool)
+    return carry, (jnp.full((B,), stop, jnp.int32), zero, zero, zero, zero, no, st.node, st.view,
+                   no)
+
+  def step(carry, xs):
+    keys, t = xs
+    # early_exit=False: the same program, every step computed (t < horizon is always true, and
+    # not a constant XLA could fold), so that the two can be compared bit for bit.
+    active = jnp.any(~carry[0].stopped) if early_exit else t < horizon
+    return skip_step(active, body, carry, keys, finished, axis_name)
 
   prev0 = jnp.full((B,), LOW_START, jnp.int32)
   # A step is recomputed in the backward pass from the carry (a step's panorama and attention
   # intermediates are most of the step's memory); only its random bits are stored.
-  body = jax.checkpoint(body, policy=save_random_bits, prevent_cse=False)  # in a scan: no CSE risk
-  (final, fs, prev), out = scan(body, (st0, fstate, prev0), step_keys(key, horizon, 2),
-                                python_loop)
+  step = jax.checkpoint(step, policy=save_random_bits, prevent_cse=False)  # in a scan: no CSE risk
+  (final, fs, prev), out = scan(step, (st0, fstate, prev0),
+                                (step_keys(key, horizon, 2), jnp.arange(horizon)), python_loop)
   action, logp, ent, value, reward, mask, nodes, views, valid = out
   # Bootstrap value for episodes still running at the horizon: one more critic evaluation.
   visual = scene_visual(world, final, scene)
@@ -200,6 +221,7 @@ def _follow(follower, params, world, batch, tokens, tok_mask, key, mode, horizon
          else sim.observe(world, final, visual))
   _, _, last_value = follower.step(params, fs, obs, ctx, ctx_mask,
                                    jax.random.fold_in(key, horizon), train, env_mask)
+  last_value = jnp.where(final.stopped, 0.0, last_value)  # stopped: no bootstrap (nor skipped state)
   cat = lambda first, rest: jnp.concatenate([first[None], rest], axis=0)
   return Rollout(action=action, logp=logp, entropy=ent, value=value, reward=reward, mask=mask,
                  nodes=cat(st0.node, nodes), views=cat(st0.view, views),

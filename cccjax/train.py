@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ctypes
 import dataclasses
+import functools
 from typing import Any, Callable
 
 import jax
@@ -111,8 +112,9 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
   teacher_horizon = s.low_teacher_horizon if fol.low_level else None
   w = cfg.w_cycle
 
-  def env_terms(params, world, lab, scene, key, bl_f, bl_s):
-    """Task and cycle terms of one environment (factual, or counterfactual through `scene`).
+  def env_terms(params, world, lab, scene, key, bl_f, bl_s, axis=None):
+    """Task and cycle terms of one environment (factual, or counterfactual through `scene`);
+    `axis`: the name of the vmap over environments, if any (rollouts end when all have ended).
 
     Calls that share a model are batched together (speaker encodes and teacher forcing of the
     ground-truth and the follower's routes; follower teacher forcing on X and on X̂): fewer,
@@ -127,7 +129,7 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
     routes = [route]
     if cfg.rl or method.cycle_x:
       ro_s = rollout.follow(fol, params["follower"], world, lab, X, Xm, k(3), "sample", s.horizon,
-                            scene)
+                            scene, axis_name=axis)
       if cfg.rl:
         out["rl"], rl_metrics = losses.a2c_loss(ro_s)
         out.update(rl_metrics)
@@ -149,14 +151,15 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
                    score_x=t.score)
     texts = [(X, Xm)]
     if method.cycle_a:
-      dec = spk.sample(params["speaker"], mem, mem_mask, k(6), s.max_decode, train=True)
+      dec = spk.sample(params["speaker"], mem, mem_mask, k(6), s.max_decode, train=True,
+                       axis_name=axis)
       texts.append((jax.lax.stop_gradient(dec.tokens), dec.tok_mask))
     L = max(x.shape[1] for x, _ in texts)
     toks = _cat([_pad_tokens(x, L) for x, _ in texts])
     tmask = _cat([_pad_tokens(m, L) for _, m in texts])
     n = len(texts)
     ro_t = rollout.follow(fol, params["follower"], world, _cat([lab] * n), toks, tmask, k(0),
-                          "teacher", th, _cat([scene] * n))
+                          "teacher", th, _cat([scene] * n), axis_name=axis)
     out["il"] = losses.il_loss(rollout.batch_slice(ro_t, 0, B))
     if method.cycle_a:
       ro_a = rollout.batch_slice(ro_t, B, 2 * B)
@@ -172,7 +175,7 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
     # Environments: the factual one (empty scene) and, with a creator, the counterfactual one.
     route = rollout.route_of_batch(world, lab)
     P = route.mask.shape[1]
-    scenes = [rollout.empty_scene(B, P, F)]
+    scenes = [rollout.empty_scene(B, P, F)]  # the factual environment, beside a counterfactual one
     if method.counterfactual:
       ref = route.pano[jax.random.permutation(k(10), B)] if method.use_reference else None
       cf_pano, lam = cre.create(params["creator"], route.pano, route.act, route.mask, ref, X, Xm,
@@ -199,8 +202,13 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
       total += creator_loss
     E = len(scenes)
     env_keys = jax.random.split(k(1), E)
-    per_env = jax.vmap(env_terms, in_axes=(None, None, None, 0, 0, 0, 0))(
-        params, world, lab, _stack(scenes), env_keys, baselines["f"][:E], baselines["s"][:E])
+    if E == 1:  # factual only: no scene to look up at every step
+      per_env = jax.tree.map(lambda x: x[None], env_terms(
+          params, world, lab, None, env_keys[0], baselines["f"][0], baselines["s"][0]))
+    else:
+      per_env = jax.vmap(functools.partial(env_terms, axis="env"), axis_name="env",
+                         in_axes=(None, None, None, 0, 0, 0, 0))(
+          params, world, lab, _stack(scenes), env_keys, baselines["f"][:E], baselines["s"][:E])
     env_weight = jnp.array([1.0, cfg.w_cf_task][:E])
     cyc_weight = jnp.array([1.0, cfg.w_cf_task * float(method.cf_cycle)][:E]) * w
     task = (cfg.il_weight * per_env["il"] + per_env.get("nll", 0.0) + per_env.get("rl", 0.0))

@@ -242,16 +242,40 @@ def _world_root(scale: str, cache_dir: str) -> tuple[str, float, bool]:
   return root, time.perf_counter() - t, cached
 
 
-def build_setup(preset: str, scale: str, batch: int, cache_dir: str) -> dict:
+def random_feature_store(ds, feature_dim: int, seed: int = 0):
+  """`ds` with random float16 features of `feature_dim` dims for every included viewpoint (the
+  size of the official ResNet store at 2048), drawn in chunks: host memory is the store's."""
+  rows = np.cumsum(ds.arrays["node_mask"].astype(bool).ravel()) - 1
+  n = int(rows[-1]) + 1
+  feats = np.empty((n, 36, feature_dim), np.float16)
+  rng = np.random.default_rng(seed)
+  for i in range(0, n, 512):
+    feats[i:i + 512] = rng.standard_normal((min(512, n - i), 36, feature_dim), np.float32)
+  mask = ds.arrays["node_mask"].astype(bool)
+  feat_row = np.where(mask, rows.reshape(mask.shape), 0).astype(np.int32)
+  return dataclasses.replace(ds, feat_row=feat_row, features=feats)
+
+
+def build_setup(preset: str, scale: str, batch: int, cache_dir: str, data_dir: str | None = None,
+                feature_dim: int | None = None) -> dict:
   """World, agents, initial state and one fixed labeled/unlabeled batch, as experiments.run has
-  them (numpy batches from Episodes.take, transferred at each call)."""
+  them (numpy batches from Episodes.take, transferred at each call). With `data_dir`: the real
+  R2R train split and graphs, with random float16 features of `feature_dim` dims (0: none)."""
   import jax
   from cccjax import config, sim, train
   from cccjax.data import dataset, r2r
   cfg = config.make_config(preset, scale, batch=batch)
-  root, world_s, cached = _world_root(scale, cache_dir)
   t = time.perf_counter()
-  ds = dataset.load_dataset(root, splits=["train"], cache_dir=cache_dir)
+  if data_dir is None:
+    root, world_s, cached = _world_root(scale, cache_dir)
+    t = time.perf_counter()
+    ds = dataset.load_dataset(root, splits=["train"], cache_dir=cache_dir)
+  else:
+    ds = dataset.load_dataset(data_dir, splits=["train"], features="none", cache_dir=cache_dir)
+    if feature_dim:
+      ds = random_feature_store(ds, feature_dim)
+    world_s, cached = time.perf_counter() - t, True
+    t = time.perf_counter()
   world = jax.block_until_ready(sim.make_world(ds.graphs(), ds.features))
   load_s = time.perf_counter() - t
   t = time.perf_counter()
@@ -263,16 +287,20 @@ def build_setup(preset: str, scale: str, batch: int, cache_dir: str) -> dict:
   rng = np.random.default_rng(0)
   lab = tr.take(rng.choice(len(tr), cfg.batch_size, replace=False))
   u = unl.take(rng.choice(len(unl), cfg.s.unlabeled_batch, replace=False))
-  return dict(cfg=cfg, ds=ds, world=world, agents=agents, state=state, lab=lab, unl=u,
+  return dict(cfg=cfg, ds=ds, world=world, agents=agents, state=state, lab=lab, unl=u, tr=tr,
+              unl_all=unl,
               world_s=world_s, world_cached=cached, load_s=load_s, init_s=init_s)
 
 
 def bench_train(preset: str, scale: str, batch: int, steps: int, warmup: int,
-                step_budget_s: float, cache_dir: str) -> dict:
+                step_budget_s: float, cache_dir: str, data_dir: str | None = None,
+                feature_dim: int | None = None, fresh_batches: bool = False) -> dict:
+  """One train row. fresh_batches: a new random batch at every step (as a run sees them: the
+  rollouts' early exit depends on the batch), else one fixed batch."""
   import jax
   from cccjax import train
   counter = CompileCounter()
-  s = build_setup(preset, scale, batch, cache_dir)
+  s = build_setup(preset, scale, batch, cache_dir, data_dir, feature_dim)
   cfg, world, state, lab, unl = s["cfg"], s["world"], s["state"], s["lab"], s["unl"]
   step = train.make_train_step(cfg, s["agents"])
   args = (world, state, lab, unl)
@@ -291,8 +319,10 @@ def bench_train(preset: str, scale: str, batch: int, steps: int, warmup: int,
   train.release_host_memory()  # as the run's step does after compiling
 
   counter.active = True  # every call below should reuse the program compiled above
+  batches = _batches(s, fresh_batches)
   times = []
   for i in range(warmup):
+    lab, unl = next(batches)
     t = time.perf_counter()
     state, m = step(world, state, lab, unl)
     jax.block_until_ready((state, m))
@@ -304,6 +334,7 @@ def bench_train(preset: str, scale: str, batch: int, steps: int, warmup: int,
   timed = steps if not per else int(max(3, min(steps, step_budget_s // per)))
   times, cpu = [], []
   for _ in range(timed):
+    lab, unl = next(batches)
     t, c = time.perf_counter(), time.process_time()
     state, m = step(world, state, lab, unl)
     jax.block_until_ready((state, m))
@@ -313,8 +344,11 @@ def bench_train(preset: str, scale: str, batch: int, steps: int, warmup: int,
   rate = max(rate, matmul_rate())  # before and after the steps: the better of the two
   step_s = float(np.median(times))
   loss = float(m["loss"])
+  import cccjax
   return dict(kind="train", preset=preset, scale=scale, batch=cfg.batch_size,
-              unlabeled_batch=cfg.s.unlabeled_batch, world=cfg.s.world,
+              unlabeled_batch=cfg.s.unlabeled_batch,
+              world="r2r" if data_dir else cfg.s.world, feature_dim=s["world"].feature_dim,
+              fresh_batches=fresh_batches, source=os.path.dirname(os.path.dirname(cccjax.__file__)),
               world_build_s=s["world_s"], world_cached=s["world_cached"], load_s=s["load_s"],
               init_s=s["init_s"], lower_s=lower_s, compile_s=compile_s,
               lower_compile_s=lower_s + compile_s, first_step_s=first_s, timed_steps=timed,
@@ -332,6 +366,18 @@ def bench_train(preset: str, scale: str, batch: int, steps: int, warmup: int,
               retraces=counter.traces, recompiles=counter.compiles,
               cache_size=step._cache_size(), loss=loss, peak_rss_after_compile_mb=rss_compile,
               peak_rss_mb=peak_rss_mb(), **mem)
+
+
+def _batches(s: dict, fresh: bool):
+  """Endless (labeled, unlabeled) batches: the setup's fixed pair, or fresh random ones."""
+  if not fresh:
+    while True:
+      yield s["lab"], s["unl"]
+  tr, unl, cfg = s["tr"], s["unl_all"], s["cfg"]
+  rng = np.random.default_rng(1)
+  while True:
+    yield (tr.take(rng.choice(len(tr), cfg.batch_size, replace=False)),
+           unl.take(rng.choice(len(unl), cfg.s.unlabeled_batch, replace=False)))
 
 
 def bench_seeds(preset: str, scale: str, batch: int, seeds: int, steps: int,
@@ -845,6 +891,21 @@ def profile_text(p: dict, mach: dict) -> str:
 # Parent: subprocesses, tables
 
 
+def export_revision(rev: str, dest: str) -> str:
+  """The tree of git revision `rev` (cccjax and experiments) extracted into `dest`: its cccjax is
+  what a --compare child imports. Returns the full commit hash."""
+  root = subprocess.run(["git", "rev-parse", "--show-toplevel"], capture_output=True, text=True,
+                        check=True).stdout.strip()
+  commit = subprocess.run(["git", "-C", root, "rev-parse", "--verify", rev + "^{commit}"],
+                          capture_output=True, text=True)
+  if commit.returncode:
+    raise SystemExit(f"--compare {rev}: not a git revision of {root}")
+  archive = subprocess.run(["git", "-C", root, "archive", "--format=tar", rev, "cccjax"],
+                           capture_output=True, check=True).stdout
+  subprocess.run(["tar", "-x", "-C", dest], input=archive, check=True)
+  return commit.stdout.strip()
+
+
 def run_child(spec: dict, timeout: float) -> dict:
   cmd = [sys.executable, "-m", "experiments.bench", "--_child", json.dumps(spec)]
   t = time.perf_counter()
@@ -861,6 +922,9 @@ def run_child(spec: dict, timeout: float) -> dict:
 
 def child_main(spec: dict) -> int:
   what = spec.pop("what")
+  source = spec.pop("source_dir", None)
+  if source:  # --compare: import cccjax from a checkout of another revision
+    sys.path.insert(0, source)
   fn = dict(train=bench_train, eval=bench_eval, sim=bench_sim, seeds=bench_seeds,
             matmul=None)[what]
   if what == "matmul":
@@ -921,17 +985,19 @@ def tables(rows: list[dict], mach: dict, note: str) -> str:
     out.append("")
   train_rows = [r for r in rows if r.get("kind") == "train" or r.get("what") == "train"]
   if train_rows:
-    out += ["| preset | scale | batch | world build s | compile s | step s | CPU s/step | timed steps |"
-            " episodes/s | GFLOP/step (XLA) | GFLOP/step | FLOP util | retraces | peak RSS MB |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    out += ["| preset | scale | batch | world | F | world build s | compile s | step s | CPU s/step |"
+            " timed steps | episodes/s | GFLOP/step (XLA) | GFLOP/step | FLOP util | retraces |"
+            " peak RSS MB |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in train_rows:
+      names = f"| {r['preset']} | {r['scale']} | {r['batch']} | {r.get('world', '')} |" \
+              f" {r.get('feature_dim', '')} |"
       if "error" in r:
-        out.append(f"| {r['preset']} | {r['scale']} | {r['batch']} | error: {r['error'][:120]} |"
-                   + " |" * 10)
+        out.append(f"{names} error: {r['error'][:120]} |" + " |" * 10)
         continue
       world = f"{r['world_build_s'] + r['load_s']:.1f}" + ("" if r["world_cached"] else " (generated)")
       out.append(
-          f"| {r['preset']} | {r['scale']} | {r['batch']} | {world} | {r['lower_compile_s']:.1f} |"
+          f"{names} {world} | {r['lower_compile_s']:.1f} |"
           f" {r['step_s']:.3f} | {_f(r.get('step_cpu_s'), '{:.3f}')} | {r['timed_steps']} |"
           f" {r['episodes_per_s']:.1f} |"
           f" {_f(r['gflop_xla'])} | {r['gflop']:.2f} | {100 * r['flop_util']:.1f}% |"
@@ -946,6 +1012,23 @@ def tables(rows: list[dict], mach: dict, note: str) -> str:
             " FLOP util = GFLOP / step / matmul rate measured in the same process."
             " retraces: compiles of train_step after its lower + compile (jax.monitoring), during the"
             " warm-up steps / during the timed steps.", ""]
+  pairs = [r for r in rows if r.get("kind") == "compare"]
+  if pairs:
+    rev = pairs[0]["revision"]
+    out += [f"Side by side: revision {rev[:10]} (base) against the working tree, one after the"
+            " other in this invocation, same machine.", "",
+            "| preset | scale | batch | world | F | step s base / tree | speedup |"
+            " compile s base / tree | peak RSS MB base / tree |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in pairs:
+      b, w = r["base"], r["tree"]
+      names = f"| {r['preset']} | {r['scale']} | {r['batch']} | {r['world']} | {r['feature_dim']} |"
+      if "error" in b or "error" in w:
+        out.append(f"{names} error: {(b.get('error') or w.get('error'))[:120]} | | | |")
+        continue
+      out.append(f"{names} {b['step_s']:.3f} / {w['step_s']:.3f} | {b['step_s'] / w['step_s']:.2f}x |"
+                 f" {b['lower_compile_s']:.1f} / {w['lower_compile_s']:.1f} |"
+                 f" {b['peak_rss_mb']:.0f} / {w['peak_rss_mb']:.0f} |")
+    out += [""]
   out += _section(
       rows, "seeds", ["seeds vmapped", "scale", "batch", "seeds", "compile s (one / vmapped)",
                       "step s (one)", "step s (vmapped)", "speedup over one after another"],
@@ -974,6 +1057,35 @@ def tables(rows: list[dict], mach: dict, note: str) -> str:
   return "\n".join(out)
 
 
+def compare(args, mach: dict, specs: list[dict]) -> int:
+  """--compare REV: every train spec measured with REV's cccjax, then with the working tree's."""
+  import tempfile
+  rows = [dict(what="matmul")]
+  rows = [run_child(rows[0], args.timeout_s)]
+  with tempfile.TemporaryDirectory() as tmp:
+    rev = export_revision(args.compare, tmp)
+    for spec in specs:
+      label = " ".join(f"{k}={v}" for k, v in spec.items() if k not in ("cache_dir", "data_dir"))
+      pair = {}
+      for side, source in (("base", tmp), ("tree", None)):
+        print(f"[bench] {side} ({rev[:10] if source else 'working tree'}) {label} ...", flush=True)
+        pair[side] = run_child(dict(spec, source_dir=source) if source else spec, args.timeout_s)
+        print("[bench]   " + json.dumps({k: (round(v, 4) if isinstance(v, float) else v)
+                                         for k, v in pair[side].items() if k != "step_times_s"}),
+              flush=True)
+      rows.append(dict(kind="compare", revision=rev, preset=spec["preset"], scale=spec["scale"],
+                       batch=spec["batch"], world="r2r" if spec.get("data_dir") else "synthetic",
+                       feature_dim=pair["tree"].get("feature_dim", spec.get("feature_dim")), **pair))
+  rows.append(run_child(dict(what="matmul"), args.timeout_s))
+  text = tables(rows, mach, args.note)
+  with open(os.path.join(args.out, "compare.json"), "w") as f:
+    json.dump(dict(machine=mach, note=args.note, rows=rows), f, indent=1)
+  with open(os.path.join(args.out, "compare.md"), "w") as f:
+    f.write(text + "\n")
+  print(text)
+  return 0
+
+
 def parse_args(argv):
   p = argparse.ArgumentParser(prog="python -m experiments.bench", description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -987,6 +1099,16 @@ def parse_args(argv):
   p.add_argument("--warmup", type=int, default=2)
   p.add_argument("--step_budget_s", type=float, default=60.0,
                  help="fewer timed steps (at least 3) where --steps would take longer")
+  p.add_argument("--data", choices=("synthetic", "r2r"), default="synthetic",
+                 help="train rows on the scale's synthetic world, or on the real R2R train split"
+                      " and graphs (--data_dir) with random float16 features of --feature_dims")
+  p.add_argument("--feature_dims", nargs="+", type=int, default=[2048],
+                 help="with --data r2r: visual feature sizes (2048 ResNet; 512/768 CLIP/ViT; 0 none)")
+  p.add_argument("--fresh_batches", action="store_true",
+                 help="a new random batch at every timed step (as a run), not one fixed batch")
+  p.add_argument("--compare", metavar="REV",
+                 help="time git revision REV's cccjax and the working tree's, one after the other,"
+                      " for every train row, and tabulate the ratios")
   p.add_argument("--data_dir", default=os.path.join("..", "shared", "data", "r2r"))
   p.add_argument("--eval_feature_dim", type=int, default=2048)
   p.add_argument("--sim_feature_dims", nargs="+", type=int, default=[0, 2048])
@@ -1030,10 +1152,17 @@ def main(argv=None) -> int:
 
   have_data = os.path.isdir(os.path.join(args.data_dir, "connectivity"))
   specs = [dict(what="matmul")]
+  if args.data == "r2r" and not have_data:
+    raise SystemExit(f"--data r2r: real R2R data not found at {args.data_dir} (pass --data_dir)")
   if "train" in args.only:
+    extra = [dict()] if args.data == "synthetic" else [
+        dict(data_dir=os.path.abspath(args.data_dir), feature_dim=d) for d in args.feature_dims]
     specs += [dict(what="train", preset=pr, scale=sc, batch=b, steps=args.steps,
-                   warmup=args.warmup, step_budget_s=args.step_budget_s, cache_dir=args.cache_dir)
-              for sc in args.scales for pr in args.presets for b in args.batches]
+                   warmup=args.warmup, step_budget_s=args.step_budget_s, cache_dir=args.cache_dir,
+                   fresh_batches=args.fresh_batches, **e)
+              for sc in args.scales for pr in args.presets for b in args.batches for e in extra]
+  if args.compare:
+    return compare(args, mach, [s for s in specs if s["what"] == "train"])
   if "seeds" in args.only:  # at the cpu scale, the sweeps' scale
     specs += [dict(what="seeds", preset=pr, scale="cpu", batch=32, seeds=args.seeds, steps=5,
                    cache_dir=args.cache_dir) for pr in args.presets if pr in ("sf_base", "sf_ccc")]

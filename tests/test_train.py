@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from cccjax import config, losses, rollout, sim, train
-from cccjax.constants import PAD
+from cccjax.constants import EOS, PAD
 from cccjax.data import r2r
 
 
@@ -47,6 +47,60 @@ def test_scan_rollout_equals_python_loop(setup, follower, mode):
   for x, y in zip(jax.tree.leaves(scanned), jax.tree.leaves(looped)):
     np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-5)
   assert scanned.logp.shape == (6, 4) and scanned.nodes.shape == (7, 4)
+
+
+def _bitwise(a, b):
+  for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+@pytest.mark.parametrize("follower", ["rcm", "seq2seq"])
+def test_rollout_early_exit_changes_nothing(setup, follower):
+  """Skipping the steps after every episode has stopped gives the fixed-horizon program's rollout
+  and gradients bit for bit (the skip is taken: every episode stops well before the horizon)."""
+  ds, world, _ = setup
+  cfg = config.make_config(f"{follower}_base", "smoke")
+  agents = train.make_agents(cfg, len(ds.vocab), ds.feature_dim)
+  params = agents.follower.init(jax.random.key(0))
+  b = ds.splits["train"].take(np.arange(4))
+  X = b["tokens"]
+
+  def run(params, early_exit):
+    ro = rollout.follow(agents.follower, params, world, b, X, X != PAD, jax.random.key(5),
+                        "sample", 40, early_exit=early_exit)
+    return losses.a2c_loss(ro)[0] + jnp.sum(ro.logp), ro
+
+  grad = jax.jit(jax.grad(run, has_aux=True), static_argnums=1)
+  (g_skip, ro_skip), (g_full, ro_full) = grad(params, True), grad(params, False)
+  assert not np.asarray(ro_full.mask[-10:]).any()  # the last 10 steps were skipped
+  _bitwise(ro_skip, ro_full)
+  _bitwise(g_skip, g_full)
+
+
+def test_decode_early_exit_changes_nothing(setup):
+  ds, _, _ = setup
+  cfg = config.make_config("sf_base", "smoke")
+  spk = train.make_agents(cfg, len(ds.vocab), ds.feature_dim).speaker
+  params = spk.init(jax.random.key(0))
+  # EOS made likely, so that every row ends well before the limit and the skip is taken.
+  bias = params["params"]["proj"]["bias"]
+  params["params"]["proj"]["bias"] = bias.at[EOS].add(4.0)
+  D = ds.feature_dim + 128
+  pano = jax.random.normal(jax.random.key(1), (3, 4, 36, D))
+  act = jax.random.normal(jax.random.key(2), (3, 4, D))
+  mask = jnp.arange(4)[None] < jnp.array([[4], [2], [3]])
+
+  def run(params, early_exit):
+    mem, mm = spk.encode(params, pano, act, mask, jax.random.key(3), True)
+    dec = spk.decode(params, mem, mm, jax.random.key(4), 60, greedy=False, train=True,
+                     early_exit=early_exit)
+    return jnp.sum(dec.logp), dec
+
+  grad = jax.jit(jax.grad(run, has_aux=True), static_argnums=1)
+  (g_skip, d_skip), (g_full, d_full) = grad(params, True), grad(params, False)
+  assert not np.asarray(d_full.mask[:, -10:]).any()  # every row ended 10 steps before the limit
+  _bitwise(d_skip, d_full)
+  _bitwise(g_skip, g_full)
 
 
 def test_teacher_rollout_follows_the_path(setup):

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from cccjax.constants import ANGLE_FEAT_DIM, EOS, LAMBDA_LOGITS, NUM_VIEWS, PAD
-from cccjax.models.layers import (LSTM, LSTMState, ModelConfig, SeqEncoder, SoftDotAttention,
+from cccjax.models.layers import (Dropout, LSTM, LSTMState, ModelConfig, SeqEncoder, SoftDotAttention,
                                   check_view_dim, masked_max, rngs_for)
 
 
@@ -53,7 +53,7 @@ class _Instruction(nn.Module):
   def __call__(self, tokens: jax.Array, tok_mask: jax.Array,
                deterministic: bool) -> tuple[jax.Array, LSTMState]:
     # tokens: (B, L) int32; tok_mask: (B, L) bool
-    drop = nn.Dropout(self.cfg.dropout)
+    drop = Dropout(self.cfg.dropout)
     x = drop(nn.Embed(self.cfg.vocab_size, self.cfg.wemb)(tokens), deterministic=deterministic)
     enc = SeqEncoder(self.cfg.hidden, bidirectional=True)(x, tok_mask)
     h0 = jnp.tanh(nn.Dense(self.cfg.hidden, name="h0_proj")(masked_max(enc.outputs, tok_mask)))
@@ -103,7 +103,7 @@ class CreatorModule(nn.Module):
       raise ValueError(f"unknown lambda_logit {self.lambda_logit!r}; expected {LAMBDA_LOGITS}")
     c = self.cfg
     self.text = _Instruction(c)
-    self.drop = nn.Dropout(c.dropout)
+    self.drop = Dropout(c.dropout)
     # Choice (paper silent): the descriptor LSTM starts from the instruction summary and reads the
     # max-pooled panorama, the full action feature and an attended instruction vector at each step.
     self.route = _RouteLSTM(c.hidden, view_attention=False)
@@ -159,7 +159,7 @@ class DiscriminatorModule(nn.Module):
   def setup(self):
     c = self.cfg
     self.text = _Instruction(c)
-    self.drop = nn.Dropout(c.dropout)
+    self.drop = Dropout(c.dropout)
     self.act_embed = nn.Dense(c.aemb)
     self.route = _RouteLSTM(c.hidden, view_attention=True)
     self.head_hidden = nn.Dense(c.hidden)

@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from cccjax.constants import ANGLE_FEAT_DIM, NUM_LOW_ACTIONS, NUM_VIEWS
-from cccjax.models.layers import (Critic, FeatureDropout, LSTM, LSTMState, ModelConfig,
+from cccjax.models.layers import (Critic, Dropout, FeatureDropout, LSTM, LSTMState, ModelConfig,
                                   SeqEncoder, SoftDotAttention, check_view_dim, env_drop,
                                   masked_max, reverse_valid, rngs_for)
 
@@ -85,7 +85,7 @@ class _TextEncoder(nn.Module):
       tokens = reverse_valid(tokens, tok_mask)
     # Choice (paper silent): learned word embeddings with dropout instead of SF's fixed GloVe.
     x = nn.Embed(self.cfg.vocab_size, self.cfg.wemb)(tokens)
-    x = nn.Dropout(self.cfg.dropout)(x, deterministic=deterministic)
+    x = Dropout(self.cfg.dropout)(x, deterministic=deterministic)
     enc = SeqEncoder(self.cfg.hidden, self.bidirectional)(x, tok_mask)
     init = nn.Dense(self.cfg.hidden, name="h0_proj")
     if self.bidirectional:
@@ -93,7 +93,7 @@ class _TextEncoder(nn.Module):
       h0 = jnp.tanh(init(masked_max(enc.outputs, tok_mask)))
     else:
       h0 = jnp.tanh(init(enc.final.h))  # SF / Seq2Seq: tanh(Linear(h_T))
-    ctx = nn.Dropout(self.cfg.dropout)(enc.outputs, deterministic=deterministic)
+    ctx = Dropout(self.cfg.dropout)(enc.outputs, deterministic=deterministic)
     return ctx, LSTMState(enc.final.c, h0)
 
 
@@ -120,7 +120,7 @@ class EnvDropFollower(_FollowerBase):
   def setup(self):
     c = self.cfg
     self.text = _TextEncoder(c, bidirectional=True, reverse=False)
-    self.drop = nn.Dropout(c.dropout)
+    self.drop = Dropout(c.dropout)
     self.feat_drop = FeatureDropout(self.feat_dim, c.feat_dropout)
     self.act_embed = nn.Dense(c.aemb)
     self.pano_att = SoftDotAttention()
@@ -153,7 +153,7 @@ class SpeakerFollowerFollower(_FollowerBase):
   def setup(self):
     c = self.cfg
     self.text = _TextEncoder(c, bidirectional=False, reverse=True)
-    self.drop = nn.Dropout(c.dropout)
+    self.drop = Dropout(c.dropout)
     # Choice (paper silent): SF had no feature dropout; it gets EnvDrop's (cfg.feat_dropout) so env-drop
     # baselines compare alike across followers; set feat_dropout=0 for the reference.
     self.feat_drop = FeatureDropout(self.feat_dim, c.feat_dropout)
@@ -190,7 +190,7 @@ class Seq2SeqFollower(_FollowerBase):
   def setup(self):
     c = self.cfg
     self.text = _TextEncoder(c, bidirectional=False, reverse=True)
-    self.drop = nn.Dropout(c.dropout)
+    self.drop = Dropout(c.dropout)
     self.act_embed = nn.Embed(NUM_LOW_INPUT_ACTIONS, c.low_aemb)
     self.lstm = LSTM(c.hidden)
     self.text_att = SoftDotAttention(tilde=True)

@@ -79,17 +79,63 @@ def check_view_dim(x: jax.Array, feat_dim: int, what: str) -> None:
                      f" {feat_dim + ANGLE_FEAT_DIM}")
 
 
-def map_visual(x: jax.Array, feat_dim: int, fn: Callable[[jax.Array], jax.Array]) -> jax.Array:
-  """Applies fn to the visual dims x[..., :feat_dim] only; angle dims pass through."""
+def env_drop(x: jax.Array, feat_dim: int, env_mask: jax.Array) -> jax.Array:
+  """Multiplies the visual dims of x (B, ..., F+128) by a per-sample mask env_mask (B, F); the
+  angle dims pass through (one fused multiply: no split and re-concatenation of x)."""
   if feat_dim == 0:
     return x
-  return jnp.concatenate([fn(x[..., :feat_dim]), x[..., feat_dim:]], axis=-1)
-
-
-def env_drop(x: jax.Array, feat_dim: int, env_mask: jax.Array) -> jax.Array:
-  """Multiplies the visual dims of x (B, ..., F+128) by a per-sample mask env_mask (B, F)."""
   shape = (env_mask.shape[0],) + (1,) * (x.ndim - 2) + (feat_dim,)
-  return map_visual(x, feat_dim, lambda v: v * env_mask.reshape(shape))
+  pad = [(0, 0)] * (x.ndim - 1) + [(0, x.shape[-1] - feat_dim)]
+  return x * jnp.pad(env_mask.reshape(shape), pad, constant_values=1.0)
+
+
+def _mix32(h: jax.Array) -> jax.Array:
+  # A 32-bit integer finaliser (xor-shift-multiply, the "lowbias32" constants): a bijection whose
+  # output bits each depend on every input bit.
+  h = h ^ (h >> 16)
+  h = h * jnp.uint32(0x7FEB352D)
+  h = h ^ (h >> 15)
+  h = h * jnp.uint32(0x846CA68B)
+  return h ^ (h >> 16)
+
+
+def keep_mask(key: jax.Array, shape: tuple[int, ...], keep: float) -> jax.Array:
+  """Bool mask of `shape`, each entry True with probability `keep` (to 2^-32), a deterministic
+  function of `key`. The key gives two 32-bit seeds; each entry hashes its flat index with them.
+  Why not jax.random.bernoulli: XLA:CPU's generators cost 3-12 ns per element (60 ms for one
+  64 x 36 x 2048 mask, drawn at every rollout step); the hash is fused elementwise integer
+  arithmetic (2.6 ms), and under remat it is recomputed, not stored (README, Performance)."""
+  seed = jax.random.bits(key, (2,), jnp.uint32)
+  index = jnp.zeros(shape, jnp.uint32)
+  stride = 1
+  for axis in reversed(range(len(shape))):
+    index = index + jax.lax.broadcasted_iota(jnp.uint32, shape, axis) * jnp.uint32(stride)
+    stride *= shape[axis]
+  h = _mix32(_mix32(index ^ seed[0]) + seed[1])  # two rounds: streams of two keys never align
+  threshold = min(int(round(keep * 2.0 ** 32)), 2 ** 32 - 1)
+  return h < jnp.uint32(threshold)
+
+
+class Dropout(nn.Module):
+  """Inverted dropout with `keep_mask`'s hash bits; otherwise as flax's `nn.Dropout` (the
+  'dropout' rng collection, `deterministic` turns it off). `feat_dim` set: only the first
+  feat_dim entries of the last axis are dropped (the visual dims of a view feature; the 128
+  angle dims pass through unscaled), in one fused select."""
+  rate: float
+  feat_dim: int | None = None
+
+  @nn.compact
+  def __call__(self, x: jax.Array, deterministic: bool) -> jax.Array:
+    if deterministic or self.rate == 0.0 or self.feat_dim == 0:
+      return x
+    if self.rate >= 1.0:
+      raise ValueError(f"dropout rate must be below 1, got {self.rate}")
+    keep = keep_mask(self.make_rng("dropout"), x.shape, 1.0 - self.rate)
+    scale = jnp.asarray(1.0 / (1.0 - self.rate), x.dtype)
+    if self.feat_dim is None:
+      return jnp.where(keep, x * scale, 0.0)
+    visual = jax.lax.broadcasted_iota(jnp.int32, x.shape, x.ndim - 1) < self.feat_dim
+    return jnp.where(visual, jnp.where(keep, x * scale, 0.0), x)
 
 
 class FeatureDropout(nn.Module):
@@ -103,8 +149,7 @@ class FeatureDropout(nn.Module):
     # x: (B, ..., F+128) float32; env_mask: (B, F) float32 or None
     if env_mask is not None:
       return env_drop(x, self.feat_dim, env_mask)
-    drop = nn.Dropout(self.rate)
-    return map_visual(x, self.feat_dim, lambda v: drop(v, deterministic=deterministic))
+    return Dropout(self.rate, feat_dim=self.feat_dim)(x, deterministic)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -142,32 +187,45 @@ def step_keys(key: jax.Array, steps: int, per_step: int) -> jax.Array:
 
 
 def save_random_bits(prim, *_, **__) -> bool:
-  """Remat policy for loop bodies: keep only random bits. Recomputing the rest in the backward
-  pass beats storing a step's intermediates (GBs at the paper scale) on CPU, but dropout masks
-  cost more to redraw (RBG bits) than to store."""
+  """Remat policy for loop bodies: keep only random bits (the few seeds of the dropout hashes, the
+  sampling noise). Recomputing the rest in the backward pass beats storing a step's
+  intermediates (GBs at the paper scale) on CPU."""
   return prim.name == "random_bits"
 
 
+def skip_step(active: jax.Array, body: Callable, carry, x, skipped: Callable,
+              axis_name: str | None = None):
+  """One loop step that does no work where `active` is False: `body(carry, x)` when active,
+  else `skipped(carry, x)` (what body returns on a step where every row is finished, cheaply).
+  A fixed-length `lax.scan` over this stops computing once a batch is done, also under
+  `jax.grad` (a while loop would not differentiate) and in remat's recomputation.
+
+  `active` is a scalar. Under a vmap it is batched, which turns the cond into a select (both
+  sides run: correct, only slower); `axis_name`, the vmap's axis name, makes it one scalar over
+  the vmapped axis (active while any member is), so that the cond stays a cond."""
+  if axis_name is not None:
+    active = jax.lax.psum(active.astype(jnp.int32), axis_name) > 0
+  return jax.lax.cond(active, body, skipped, carry, x)
+
+
 def run_lstms(weights, states, xs: jax.Array, mask: jax.Array, reverse):
-  """Runs D independent LSTMs over one padded sequence in a single loop (directions with
-  reverse[d] backwards in time): half the loop steps of one loop per direction. Same gates and
-  summation order as flax's OptimizedLSTMCell; masked positions keep the carry and emit zeros."""
+  """Runs D independent LSTMs over one right-padded sequence in a single loop (directions with
+  reverse[d] read each row's valid prefix backwards): half the loop steps of one loop per
+  direction. Same gates and summation order as flax's OptimizedLSTMCell; masked positions keep
+  the carry and emit zeros. Every direction's valid steps come first, so the loop skips the
+  steps where all rows are padding (the tail past the batch's longest sequence)."""
   # weights: D tuples (W_in (I, 4H), W_h (H, 4H), b (4H,)); states: D LSTMStates (B, H);
-  # xs: (B, L, I) float32; mask: (B, L) bool. Returns D final states and D outputs (B, L, H).
+  # xs: (B, L, I) float32; mask: (B, L) bool, True on a prefix of each row.
+  # Returns D final states and D outputs (B, L, H).
   D = len(weights)
-  flip = lambda x, d: x[::-1] if reverse[d] else x  # on time-major arrays
-  x = jnp.moveaxis(xs, 1, 0)
-  x = jnp.stack([flip(x, d) for d in range(D)], 1)  # (L, D, B, I)
-  m = jnp.stack([flip(mask.T, d) for d in range(D)], 1)[..., None]  # (L, D, B, 1)
+  flip = lambda x, d: reverse_valid(x, mask) if reverse[d] else x  # batch-major
+  x = jnp.stack([jnp.moveaxis(flip(xs, d), 1, 0) for d in range(D)], 1)  # (L, D, B, I)
+  m = mask.T[:, None, :, None]  # (L, 1, B, 1): the same for every direction
   w_in = jnp.stack([w[0] for w in weights])  # (D, I, 4H)
   w_h = jnp.stack([w[1] for w in weights])  # (D, H, 4H)
   bias = jnp.stack([w[2] for w in weights])[:, None]  # (D, 1, 4H)
 
-  # Rematerialised in the backward pass: saving a step's gates costs ~13 (B, H) arrays per step
-  # (a GB at the paper scale); recomputing them from the carry is cheaper than that traffic on CPU.
-  @functools.partial(jax.checkpoint, policy=jax.checkpoint_policies.nothing_saveable,
-                     prevent_cse=False)  # in a scan: no CSE to prevent
-  def body(carry, inp):
+  def cell(carry, inp):
     c, h = carry
     x_t, m_t = inp
     y = jnp.einsum("dbh,dhk->dbk", h, w_h) + bias + jnp.einsum("dbi,dik->dbk", x_t, w_in)
@@ -176,10 +234,18 @@ def run_lstms(weights, states, xs: jax.Array, mask: jax.Array, reverse):
     new_h = jax.nn.sigmoid(o) * jnp.tanh(new_c)
     return (jnp.where(m_t, new_c, c), jnp.where(m_t, new_h, h)), jnp.where(m_t, new_h, 0.0)
 
+  # Rematerialised in the backward pass: saving a step's gates costs ~13 (B, H) arrays per step
+  # (a GB at the paper scale); recomputing them from the carry is cheaper than that traffic on CPU.
+  @functools.partial(jax.checkpoint, policy=jax.checkpoint_policies.nothing_saveable,
+                     prevent_cse=False)  # in a scan: no CSE to prevent
+  def body(carry, inp):
+    padding = lambda carry, inp: (carry, jnp.zeros_like(carry[1]))
+    return skip_step(jnp.any(inp[1]), cell, carry, inp, padding)
+
   init = (jnp.stack([s.c for s in states]), jnp.stack([s.h for s in states]))
   (c, h), out = jax.lax.scan(body, init, (x, m))  # out: (L, D, B, H)
   finals = [LSTMState(c[d], h[d]) for d in range(D)]
-  return finals, [jnp.moveaxis(flip(out[:, d], d), 0, 1) for d in range(D)]
+  return finals, [flip(jnp.moveaxis(out[:, d], 0, 1), d) for d in range(D)]
 
 
 class LSTM(nn.Module):
@@ -320,5 +386,5 @@ class Critic(nn.Module):
   def __call__(self, h: jax.Array, deterministic: bool) -> jax.Array:
     # h: (B, H) float32 -> (B,) float32
     x = nn.relu(nn.Dense(self.hidden)(h))
-    x = nn.Dropout(self.rate)(x, deterministic=deterministic)
+    x = Dropout(self.rate)(x, deterministic=deterministic)
     return nn.Dense(1)(x)[..., 0]

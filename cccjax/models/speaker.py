@@ -15,9 +15,9 @@ import jax
 import jax.numpy as jnp
 
 from cccjax.constants import ANGLE_FEAT_DIM, EOS, NUM_VIEWS, PAD, UNK
-from cccjax.models.layers import (FeatureDropout, LSTM, LSTMState, ModelConfig, SeqEncoder,
+from cccjax.models.layers import (Dropout, FeatureDropout, LSTM, LSTMState, ModelConfig, SeqEncoder,
                                   SoftDotAttention, check_view_dim, rngs_for, save_random_bits,
-                                  step_keys, zero_state)
+                                  skip_step, step_keys, zero_state)
 
 
 class Decoded(NamedTuple):
@@ -34,7 +34,7 @@ class SpeakerModule(nn.Module):
 
   def setup(self):
     c = self.cfg
-    self.drop = nn.Dropout(c.speaker_dropout)
+    self.drop = Dropout(c.speaker_dropout)
     self.feat_drop = FeatureDropout(self.feat_dim, c.feat_dropout)
     self.act_enc = SeqEncoder(c.hidden, bidirectional=True)
     self.view_att = SoftDotAttention(tilde=True)
@@ -141,8 +141,11 @@ class Speaker:
                              method="teacher_force", rngs=rngs_for(rng, train))
 
   def decode(self, params, memory: jax.Array, mem_mask: jax.Array, rng: jax.Array | None,
-             max_len: int, greedy: bool, train: bool = False) -> Decoded:
-    """Samples (or takes the argmax of) max_len - 1 words after BOS with a fixed-length lax.scan."""
+             max_len: int, greedy: bool, train: bool = False, early_exit: bool = True,
+             axis_name: str | None = None) -> Decoded:
+    """Samples (or takes the argmax of) max_len - 1 words after BOS with a fixed-length lax.scan
+    whose steps do no work once every row has ended (early_exit=False computes them all: the
+    same outputs bit for bit)."""
     b = memory.shape[0]
     vocab = self.module.cfg.vocab_size
     # UNK is forbidden as in EnvDrop. Choice (paper silent): PAD and BOS too, so that tok_mask is
@@ -168,20 +171,31 @@ class Speaker:
              jnp.where(valid, _safe_entropy(logp_all), 0.0))
       return (lstm, out[0], done | (tok == EOS)), out
 
+    def finished(carry, keys):  # what `body` returns once every row has emitted EOS
+      zero = jnp.zeros((b,), jnp.float32)
+      return carry, (jnp.full((b,), PAD, jnp.int32), jnp.zeros((b,), bool), zero, zero)
+
+    def step(carry, xs):
+      keys, t = xs  # early_exit=False: every step computed (as rollout.follow)
+      active = ~jnp.all(carry[2]) if early_exit else t < max_len
+      return skip_step(active, body, carry, keys, finished, axis_name)
+
     # Recomputed in the backward pass from the carry, random bits stored (as rollout.follow).
-    body = jax.checkpoint(body, policy=save_random_bits, prevent_cse=False)
+    step = jax.checkpoint(step, policy=save_random_bits, prevent_cse=False)
     start = (self.init_carry(b), jnp.full((b,), self.bos, jnp.int32), jnp.zeros((b,), bool))
     # Choice (paper silent): a row that never emits EOS within max_len is not cut with a forced EOS.
     with jax.named_scope("speaker_decode"):  # names the ops in profiles
-      _, (toks, valid, logp, ent) = jax.lax.scan(body, start, step_keys(rng, max_len - 1, 2))
+      _, (toks, valid, logp, ent) = jax.lax.scan(
+          step, start, (step_keys(rng, max_len - 1, 2), jnp.arange(max_len - 1)))
     toks, valid, logp, ent = (x.T for x in (toks, valid, logp, ent))  # time-major -> (B, Lmax-1)
     tokens = jnp.concatenate([jnp.full((b, 1), self.bos, jnp.int32), toks], axis=1)
     tok_mask = jnp.concatenate([jnp.ones((b, 1), bool), valid], axis=1)
     return Decoded(tokens, tok_mask, logp, valid, ent)
 
   def sample(self, params, memory, mem_mask, rng: jax.Array, max_len: int,
-             train: bool = False) -> Decoded:
-    return self.decode(params, memory, mem_mask, rng, max_len, greedy=False, train=train)
+             train: bool = False, axis_name: str | None = None) -> Decoded:
+    return self.decode(params, memory, mem_mask, rng, max_len, greedy=False, train=train,
+                       axis_name=axis_name)
 
   def greedy(self, params, memory, mem_mask, max_len: int, rng: jax.Array | None = None,
              train: bool = False) -> Decoded:
