@@ -138,21 +138,19 @@ def _entropy(logp, mask):
 
 def follow(follower: Follower, params, world: sim.World, batch: dict, tokens, tok_mask, key,
            mode: str, horizon: int, scene: Scene | None = None, env_mask=None,
-           train: bool = True, python_loop: bool = False, early_exit: bool = True,
-           axis_name: str | None = None) -> Rollout:
+           train: bool = True, python_loop: bool = False, early_exit: bool = True) -> Rollout:
   """Runs the follower on instructions `tokens` from each episode's start for `horizon` steps;
   with `early_exit` the steps after every episode has stopped do no work (the same outputs as
-  with `early_exit=False`, which computes every step, bit for bit).
-  axis_name: the name of a vmap this rollout runs under (`layers.skip_step`)."""
+  with `early_exit=False`, which computes every step, bit for bit)."""
   if mode not in MODES:
     raise ValueError(f"unknown rollout mode {mode!r}; expected one of {MODES}")
   with jax.named_scope(f"follow_{mode}"):  # names the ops in profiles
     return _follow(follower, params, world, batch, tokens, tok_mask, key, mode, horizon, scene,
-                   env_mask, train, python_loop, early_exit, axis_name)
+                   env_mask, train, python_loop, early_exit)
 
 
 def _follow(follower, params, world, batch, tokens, tok_mask, key, mode, horizon, scene,
-            env_mask, train, python_loop, early_exit, axis_name) -> Rollout:
+            env_mask, train, python_loop, early_exit) -> Rollout:
   low = follower.low_level
   K = world.graphs.num_slots
   stop = LOW_STOP if low else K
@@ -206,7 +204,7 @@ def _follow(follower, params, world, batch, tokens, tok_mask, key, mode, horizon
     # early_exit=False: the same program, every step computed (t < horizon is always true, and
     # not a constant XLA could fold), so that the two can be compared bit for bit.
     active = jnp.any(~carry[0].stopped) if early_exit else t < horizon
-    return skip_step(active, body, carry, keys, finished, axis_name)
+    return skip_step(active, body, carry, keys, finished)
 
   prev0 = jnp.full((B,), LOW_START, jnp.int32)
   # A step is recomputed in the backward pass from the carry (a step's panorama and attention
@@ -243,6 +241,15 @@ def pad_route(route: Route, length: int) -> Route:
     return route
   pad = lambda x: jnp.pad(x, [(0, 0), (0, extra)] + [(0, 0)] * (x.ndim - 2))
   return jax.tree.map(pad, route)
+
+
+def split_envs(ro: Rollout, E: int) -> Rollout:
+  """A rollout of E folded environments (batch E * B) as E rollouts: (E, T, B) and (E, B) fields."""
+  tm = lambda x: jnp.moveaxis(x.reshape((x.shape[0], E, -1) + x.shape[2:]), 1, 0)
+  bm = lambda x: x.reshape((E, -1) + x.shape[1:])
+  fields = {f: (bm if f == "last_value" else tm)(getattr(ro, f))
+            for f in Rollout._fields if f != "final"}
+  return Rollout(final=jax.tree.map(bm, ro.final), **fields)
 
 
 def batch_slice(ro: Rollout, start: int, stop: int) -> Rollout:

@@ -1,16 +1,15 @@
 """TrainState and the single train_step that updates follower, speaker, creator and discriminator.
 
 `make_train_step(cfg, agents, method)` builds one jitted function; the `Method` decides at trace
-time which terms exist. The cycle and task terms are written once per environment and vmapped
-over the factual and the counterfactual environment (the cycle terms themselves are per-episode
-functions vmapped over the batch, `losses.batched_cycle_term`).
+time which terms exist. The task and cycle terms run the models once on the factual and the
+counterfactual environment folded into one batch; their per-episode losses are vmapped over the
+environments (and the cycle terms over the batch, `losses.batched_cycle_term`).
 """
 
 from __future__ import annotations
 
 import ctypes
 import dataclasses
-import functools
 from typing import Any, Callable
 
 import jax
@@ -86,8 +85,9 @@ def _init_state(cfg: Config, agents: Agents, key: jax.Array) -> TrainState:
                     key=base_key)
 
 
-def _stack(trees):
-  return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
+def _by_env(x, E: int):
+  """(E * B, ...) -> (E, B, ...): a batch of E folded environments, split."""
+  return x.reshape((E, x.shape[0] // E) + x.shape[1:])
 
 
 def _cat(trees):
@@ -112,59 +112,66 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
   teacher_horizon = s.low_teacher_horizon if fol.low_level else None
   w = cfg.w_cycle
 
-  def env_terms(params, world, lab, scene, key, bl_f, bl_s, axis=None):
-    """Task and cycle terms of one environment (factual, or counterfactual through `scene`);
-    `axis`: the name of the vmap over environments, if any (rollouts end when all have ended).
+  def env_terms(params, world, lab, scene, key, bl_f, bl_s, E):
+    """Task and cycle terms of E environments at once: `lab` is the batch repeated E times
+    along its batch axis and `scene` (None: factual only) overrides each copy's views (the
+    factual copy's scene rows are empty). Every model runs once on the folded batch; only the
+    cheap per-episode losses are vmapped over the environments (`_by_env`). Values: (E,) per
+    term, (E, B) per-episode scores.
 
-    Calls that share a model are batched together (speaker encodes and teacher forcing of the
-    ground-truth and the follower's routes; follower teacher forcing on X and on X̂): fewer,
-    larger programs compile faster and run faster.
+    Folded rather than vmapped over E: the rollouts' early exit (a cond in each loop step)
+    stays a cond, where under vmap its batched operands made every branch's gradients batched.
+    Calls that share a model are batched together too (speaker encodes and teacher forcing of
+    the ground-truth and the follower's routes; follower teacher forcing on X and on X̂).
     """
     X, Xm = lab["tokens"], lab["tokens"] != PAD
-    B = X.shape[0]
+    N = X.shape[0]  # E * B
     k = lambda i: jax.random.fold_in(key, i)
+    by_env = lambda x: _by_env(x, E)
     out = {}
     route = rollout.route_of_batch(world, lab, scene)
     th = teacher_horizon or route.mask.shape[1]
     routes = [route]
     if cfg.rl or method.cycle_x:
       ro_s = rollout.follow(fol, params["follower"], world, lab, X, Xm, k(3), "sample", s.horizon,
-                            scene, axis_name=axis)
+                            scene)
       if cfg.rl:
-        out["rl"], rl_metrics = losses.a2c_loss(ro_s)
+        out["rl"], rl_metrics = jax.vmap(losses.a2c_loss)(rollout.split_envs(ro_s, E))
         out.update(rl_metrics)
       if method.cycle_x:
         routes.append(rollout.rollout_route(world, lab, ro_s, s.route_len, scene))
     T = max(r.mask.shape[1] for r in routes)
     r = _cat([rollout.pad_route(r, T) for r in routes])
     mem_all, mm_all = spk.encode(params["speaker"], r.pano, r.act, r.mask, k(1), True)
-    mem, mem_mask = mem_all[:B], mm_all[:B]
+    mem, mem_mask = mem_all[:N], mm_all[:N]
     if not method.bt or method.cycle_x:  # BT's speaker is frozen: no NLL on the labeled data
       n = len(routes)
       lp, lm = spk.teacher_force(params["speaker"], mem_all, mm_all, _cat([X] * n),
                                  _cat([Xm] * n), k(2), True)
       if not method.bt:
-        out["nll"] = losses.speaker_nll(lp[:B], lm[:B])
+        out["nll"] = jax.vmap(losses.speaker_nll)(by_env(lp[:N]), by_env(lm[:N]))
       if method.cycle_x:
-        t = losses.batched_cycle_term(lp[B:], lm[B:], ro_s.logp.T, ro_s.mask.T, bl_s)
-        out.update(cyc_x_speaker=t.scorer.mean(), cyc_x_follower=t.sampler.mean(),
+        t = jax.vmap(losses.batched_cycle_term)(by_env(lp[N:]), by_env(lm[N:]),
+                                                by_env(ro_s.logp.T), by_env(ro_s.mask.T), bl_s)
+        out.update(cyc_x_speaker=t.scorer.mean(-1), cyc_x_follower=t.sampler.mean(-1),
                    score_x=t.score)
     texts = [(X, Xm)]
     if method.cycle_a:
-      dec = spk.sample(params["speaker"], mem, mem_mask, k(6), s.max_decode, train=True,
-                       axis_name=axis)
+      dec = spk.sample(params["speaker"], mem, mem_mask, k(6), s.max_decode, train=True)
       texts.append((jax.lax.stop_gradient(dec.tokens), dec.tok_mask))
     L = max(x.shape[1] for x, _ in texts)
     toks = _cat([_pad_tokens(x, L) for x, _ in texts])
     tmask = _cat([_pad_tokens(m, L) for _, m in texts])
     n = len(texts)
     ro_t = rollout.follow(fol, params["follower"], world, _cat([lab] * n), toks, tmask, k(0),
-                          "teacher", th, _cat([scene] * n), axis_name=axis)
-    out["il"] = losses.il_loss(rollout.batch_slice(ro_t, 0, B))
+                          "teacher", th, _cat([scene] * n))
+    out["il"] = jax.vmap(losses.il_loss)(rollout.split_envs(rollout.batch_slice(ro_t, 0, N), E))
     if method.cycle_a:
-      ro_a = rollout.batch_slice(ro_t, B, 2 * B)
-      t = losses.batched_cycle_term(ro_a.logp.T, ro_a.mask.T, dec.logp, dec.mask, bl_f)
-      out.update(cyc_a_follower=t.scorer.mean(), cyc_a_speaker=t.sampler.mean(), score_a=t.score)
+      ro_a = rollout.batch_slice(ro_t, N, 2 * N)
+      t = jax.vmap(losses.batched_cycle_term)(by_env(ro_a.logp.T), by_env(ro_a.mask.T),
+                                              by_env(dec.logp), by_env(dec.mask), bl_f)
+      out.update(cyc_a_follower=t.scorer.mean(-1), cyc_a_speaker=t.sampler.mean(-1),
+                 score_a=t.score)
     return out
 
   def loss(params, world, baselines, lab, unl, key):
@@ -201,14 +208,9 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
         total += cfg.w_disc * aux["disc"]
       total += creator_loss
     E = len(scenes)
-    env_keys = jax.random.split(k(1), E)
-    if E == 1:  # factual only: no scene to look up at every step
-      per_env = jax.tree.map(lambda x: x[None], env_terms(
-          params, world, lab, None, env_keys[0], baselines["f"][0], baselines["s"][0]))
-    else:
-      per_env = jax.vmap(functools.partial(env_terms, axis="env"), axis_name="env",
-                         in_axes=(None, None, None, 0, 0, 0, 0))(
-          params, world, lab, _stack(scenes), env_keys, baselines["f"][:E], baselines["s"][:E])
+    scene = None if E == 1 else _cat(scenes)  # factual only: no scene to look up at every step
+    per_env = env_terms(params, world, _cat([lab] * E), scene, k(1), baselines["f"][:E],
+                        baselines["s"][:E], E)
     env_weight = jnp.array([1.0, cfg.w_cf_task][:E])
     cyc_weight = jnp.array([1.0, cfg.w_cf_task * float(method.cf_cycle)][:E]) * w
     task = (cfg.il_weight * per_env["il"] + per_env.get("nll", 0.0) + per_env.get("rl", 0.0))

@@ -193,18 +193,13 @@ def save_random_bits(prim, *_, **__) -> bool:
   return prim.name == "random_bits"
 
 
-def skip_step(active: jax.Array, body: Callable, carry, x, skipped: Callable,
-              axis_name: str | None = None):
+def skip_step(active: jax.Array, body: Callable, carry, x, skipped: Callable):
   """One loop step that does no work where `active` is False: `body(carry, x)` when active,
   else `skipped(carry, x)` (what body returns on a step where every row is finished, cheaply).
   A fixed-length `lax.scan` over this stops computing once a batch is done, also under
-  `jax.grad` (a while loop would not differentiate) and in remat's recomputation.
-
-  `active` is a scalar. Under a vmap it is batched, which turns the cond into a select (both
-  sides run: correct, only slower); `axis_name`, the vmap's axis name, makes it one scalar over
-  the vmapped axis (active while any member is), so that the cond stays a cond."""
-  if axis_name is not None:
-    active = jax.lax.psum(active.astype(jnp.int32), axis_name) > 0
+  `jax.grad` (a while loop would not differentiate) and in remat's recomputation. Not under a
+  vmap that batches `active`: the cond then becomes a select (both sides run) and its
+  gradients batched; `train.make_loss` folds its environments into the batch instead."""
   return jax.lax.cond(active, body, skipped, carry, x)
 
 

@@ -141,8 +141,7 @@ class Speaker:
                              method="teacher_force", rngs=rngs_for(rng, train))
 
   def decode(self, params, memory: jax.Array, mem_mask: jax.Array, rng: jax.Array | None,
-             max_len: int, greedy: bool, train: bool = False, early_exit: bool = True,
-             axis_name: str | None = None) -> Decoded:
+             max_len: int, greedy: bool, train: bool = False, early_exit: bool = True) -> Decoded:
     """Samples (or takes the argmax of) max_len - 1 words after BOS with a fixed-length lax.scan
     whose steps do no work once every row has ended (early_exit=False computes them all: the
     same outputs bit for bit)."""
@@ -178,7 +177,7 @@ class Speaker:
     def step(carry, xs):
       keys, t = xs  # early_exit=False: every step computed (as rollout.follow)
       active = ~jnp.all(carry[2]) if early_exit else t < max_len
-      return skip_step(active, body, carry, keys, finished, axis_name)
+      return skip_step(active, body, carry, keys, finished)
 
     # Recomputed in the backward pass from the carry, random bits stored (as rollout.follow).
     step = jax.checkpoint(step, policy=save_random_bits, prevent_cse=False)
@@ -193,9 +192,8 @@ class Speaker:
     return Decoded(tokens, tok_mask, logp, valid, ent)
 
   def sample(self, params, memory, mem_mask, rng: jax.Array, max_len: int,
-             train: bool = False, axis_name: str | None = None) -> Decoded:
-    return self.decode(params, memory, mem_mask, rng, max_len, greedy=False, train=train,
-                       axis_name=axis_name)
+             train: bool = False) -> Decoded:
+    return self.decode(params, memory, mem_mask, rng, max_len, greedy=False, train=train)
 
   def greedy(self, params, memory, mem_mask, max_len: int, rng: jax.Array | None = None,
              train: bool = False) -> Decoded:
