@@ -4,6 +4,9 @@
   python -m experiments.bench --presets sf_ccc --scales cpu --batches 32 --only train
   python -m experiments.bench --only eval sim [--data_dir ../shared/data/r2r]
   python -m experiments.bench --profile [--profile_config sf_ccc:cpu:32]
+  python -m experiments.bench --data r2r --presets rcm_base --scales paper --batches 64 \
+      --feature_dims 2048 768 512 --only train --fresh_batches   # what users train
+  python -m experiments.bench --compare REV --presets sf_ccc --scales cpu --batches 32 --only train
 
 Train grid: --presets (sf_base rcm_base sf_ccc seq2seq_ccc) x --scales (cpu paper) x --batches
 (8 32 64). Each configuration runs in its own subprocess, so its peak RSS is its own, and reports:
@@ -17,6 +20,15 @@ for programs made of `lax.scan`s it undercounts by about the scan length. The ut
 count over the step's jaxpr instead (dot_general 2MNK, elementwise ops and reductions one per
 element, scan bodies times their length), traced with jax.checkpoint as the identity so that the
 recomputation of rematerialised loop bodies is not counted as useful work; both are reported.
+
+--data r2r: train rows on the real R2R train episodes and graphs (--data_dir), with random
+float16 features of each --feature_dims size for all 10,567 viewpoints (2048: the official
+ResNet-152 store; 512/768: CLIP/ViT sizes). --fresh_batches draws a new batch at every timed step,
+as a run does (the rollouts stop early when every episode has, so the step time depends on the
+batch). --compare REV times git revision REV's cccjax (extracted from git into a temporary
+folder, imported by the child in place of the working tree's) and the working tree's, one after
+the other for every train row, and writes compare.md with the ratios: a speedup is always a ratio
+taken in one sitting on one machine.
 
 Eval: greedy follower rollouts (random parameters: the cost does not depend on them) on the real
 val_unseen graphs, with random float16 features of --eval_feature_dim dims. Simulator: the teacher

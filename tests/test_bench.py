@@ -1,5 +1,9 @@
 """The benchmark's report: every kind of row lands in its table, error rows keep their names."""
 
+import subprocess
+
+import pytest
+
 from experiments import bench
 
 MACHINE = dict(cpu="Test CPU", cores=2, device="cpu", jax="0.0", jaxlib="0.0", flax="0.0")
@@ -26,3 +30,23 @@ def test_tables_has_each_kind_and_errors():
   assert "| sf | cpu | 128 | 10 | none | 3.0 | 500 | 4.0 | 900 |" in lines
   assert "| teacher walk | 64 | 35 | 2048 | 0.60 | 0.300 | 96,000 | 300 |" in lines
   assert "Matmul rate" in text and "100 GFLOP/s" in text
+
+
+def test_compare_rows_give_the_ratio():
+  base = dict(step_s=2.0, lower_compile_s=100.0, peak_rss_mb=3000.0)
+  tree = dict(step_s=0.8, lower_compile_s=90.0, peak_rss_mb=2500.0)
+  rows = [dict(kind="compare", revision="abcdef1234567", preset="sf_ccc", scale="cpu", batch=32,
+               world="synthetic", feature_dim=64, base=base, tree=tree)]
+  text = bench.tables(rows, MACHINE, "")
+  assert ("| sf_ccc | cpu | 32 | synthetic | 64 | 2.000 / 0.800 | 2.50x | 100.0 / 90.0 |"
+          " 3000 / 2500 |") in text.splitlines()
+  assert "revision abcdef1234 (base)" in text
+
+
+def test_export_revision_extracts_the_package(tmp_path):
+  if subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True).returncode:
+    pytest.skip("not a git checkout: --compare needs one")
+  commit = bench.export_revision("HEAD", str(tmp_path))
+  assert len(commit) == 40 and (tmp_path / "cccjax" / "train.py").exists()
+  with pytest.raises(SystemExit, match="not a git revision"):
+    bench.export_revision("no-such-revision", str(tmp_path / "x"))

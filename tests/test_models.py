@@ -11,8 +11,8 @@ import pytest
 from cccjax.constants import ANGLE_FEAT_DIM, EOS, NUM_LOW_ACTIONS, NUM_VIEWS, PAD, UNK
 from cccjax.models import (LowObs, PanoObs, make_creator, make_discriminator, make_follower,
                            make_speaker, mix, model_config, rebuild_action, record_action)
-from cccjax.models.layers import (LSTM, SeqEncoder, SoftDotAttention, masked_max, masked_softmax,
-                                  reverse_valid, rngs_for, zero_state)
+from cccjax.models.layers import (LSTM, Dropout, SeqEncoder, SoftDotAttention, keep_mask,
+                                  masked_max, masked_softmax, reverse_valid, rngs_for, zero_state)
 
 VOCAB = 12
 BOS = VOCAB - 1
@@ -170,6 +170,47 @@ def test_seq_encoder_padding_does_not_leak():
   # Forward final = output at the last valid token; backward final = backward output at token 0.
   close(ref.final.h[:, :2], ref.outputs[:, 2, :2])
   close(ref.final.h[:, 2:], ref.outputs[:, 0, 2:])
+
+
+def test_bidirectional_encoder_rows_of_any_length_equal_each_row_alone():
+  """The backward direction reads each row's own valid prefix backwards (rows of a batch end at
+  different steps, and the loop skips the steps past the longest)."""
+  enc = SeqEncoder(hidden=4, bidirectional=True)
+  lengths = [2, 5, 3]
+  x = rand(3, (3, 7, 5))
+  mask = jnp.arange(7)[None] < jnp.array(lengths)[:, None]
+  params = random_tree(jax.eval_shape(enc.init, jax.random.key(0), x, mask))
+  run = fast_jit(enc.apply)
+  both = run(params, x, mask)
+  assert np.all(np.asarray(both.outputs[:, 5:]) == 0.0)  # past the longest row: skipped, zeros
+  for row, n in enumerate(lengths):
+    alone = run(params, x[row:row + 1, :n], jnp.ones((1, n), bool))
+    close(both.outputs[row, :n], alone.outputs[0])
+    assert np.all(np.asarray(both.outputs[row, n:]) == 0.0)
+    close(both.final.h[row], alone.final.h[0])
+    close(both.final.c[row], alone.final.c[0])
+
+
+def test_dropout_masks():
+  """keep_mask: the asked keep rate, independent entries, a function of the key; Dropout with
+  feat_dim drops and rescales the visual dims only."""
+  shape = (64, 36, 40)
+  m = np.asarray(keep_mask(key(0), shape, 0.7))
+  assert abs(m.mean() - 0.7) < 0.005  # 92,160 draws: 5 standard deviations is 0.0075
+  np.testing.assert_array_equal(m, np.asarray(keep_mask(key(0), shape, 0.7)))
+  other = np.asarray(keep_mask(key(1), shape, 0.7))
+  assert abs((m == other).mean() - (0.7 ** 2 + 0.3 ** 2)) < 0.005  # independent of key 0's
+  flat = m.reshape(-1).astype(float)
+  assert abs(np.corrcoef(flat[:-1], flat[1:])[0, 1]) < 0.02  # neighbours are not correlated
+  assert abs(m.mean(axis=(0, 1)) - 0.7).max() < 0.03  # every position of the last axis alike
+  x = rand(0, (8, 36, 5 + ANGLE_FEAT_DIM))
+  drop = Dropout(0.4, feat_dim=5)
+  y = np.asarray(drop.apply({}, x, False, rngs={"dropout": key(2)}))
+  np.testing.assert_array_equal(y[..., 5:], np.asarray(x)[..., 5:])  # angle dims untouched
+  kept = y[..., :5] != 0
+  np.testing.assert_allclose(y[..., :5][kept], np.asarray(x)[..., :5][kept] / 0.6, rtol=1e-6)
+  assert 0.45 < kept.mean() < 0.75
+  np.testing.assert_array_equal(np.asarray(drop.apply({}, x, True)), np.asarray(x))
 
 
 def test_soft_dot_attention_hand_checked():
