@@ -657,8 +657,10 @@ def trace_breakdown(trace_dir: str, hlo_text: str, steps: int) -> dict:
 
 def profile_pieces(s: dict, repeats: int) -> list[dict]:
   """The step's pieces at the shapes `train.make_loss` uses (per-environment pieces vmapped over
-  the E environments and their keys, as there), each jitted and timed alone. They are re-built
-  here from the same library calls: their sum approximates, but is not, the fused step."""
+  the E environments and their keys, where `train.make_loss` now folds the environments into one
+  batch: under the vmap the rollouts' early exit runs as a select), each jitted and timed alone.
+  They are re-built here from the same library calls: their sum approximates, but is not, the
+  fused step; the trace of the full step (`--profile_parts trace`) is the measurement."""
   import jax
   import jax.numpy as jnp
   import optax
@@ -860,7 +862,8 @@ def profile_text(p: dict, mach: dict) -> str:
     lines.append(f"full train_step: {p['step_ms']:.1f} ms (median), compile {p['compile_s']:.1f} s,"
                  f" XLA temporaries {p.get('temp_mb', 0):.0f} MB; trace in {p['trace_dir']}")
   lines += ["", "Pieces, each jitted alone at the step's shapes ([E]: vmapped over the environments,",
-           "factual and counterfactual, as in train.make_loss). fwd+bwd: value_and_grad w.r.t.",
+           "factual and counterfactual; train.make_loss folds them into one batch). fwd+bwd:",
+           "value_and_grad w.r.t.",
            "the parameters the piece trains.", "",
            f"{'piece':<78} {'fwd ms':>8} {'fwd+bwd':>8} {'share':>6} {'GFLOP*':>7} {'GFLOP/s':>8}"
            f" {'temp MB':>8}"]

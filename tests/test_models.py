@@ -196,13 +196,13 @@ def test_dropout_masks():
   feat_dim drops and rescales the visual dims only."""
   shape = (64, 36, 40)
   m = np.asarray(keep_mask(key(0), shape, 0.7))
-  assert abs(m.mean() - 0.7) < 0.005  # 92,160 draws: 5 standard deviations is 0.0075
+  assert abs(m.mean() - 0.7) < 0.0075  # 92,160 draws: 5 standard deviations
   np.testing.assert_array_equal(m, np.asarray(keep_mask(key(0), shape, 0.7)))
   other = np.asarray(keep_mask(key(1), shape, 0.7))
-  assert abs((m == other).mean() - (0.7 ** 2 + 0.3 ** 2)) < 0.005  # independent of key 0's
+  assert abs((m == other).mean() - (0.7 ** 2 + 0.3 ** 2)) < 0.008  # independent of key 0's
   flat = m.reshape(-1).astype(float)
   assert abs(np.corrcoef(flat[:-1], flat[1:])[0, 1]) < 0.02  # neighbours are not correlated
-  assert abs(m.mean(axis=(0, 1)) - 0.7).max() < 0.03  # every position of the last axis alike
+  assert abs(m.mean(axis=(0, 1)) - 0.7).max() < 0.045  # each last-axis position alike (5 sd)
   x = rand(0, (8, 36, 5 + ANGLE_FEAT_DIM))
   drop = Dropout(0.4, feat_dim=5)
   y = np.asarray(drop.apply({}, x, False, rngs={"dropout": key(2)}))
