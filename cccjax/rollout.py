@@ -243,19 +243,19 @@ def pad_route(route: Route, length: int) -> Route:
   return jax.tree.map(pad, route)
 
 
+def _map_batch(ro: Rollout, time_major, batch_major) -> Rollout:
+  """Applies `time_major` to the (T, B, ...) fields and `batch_major` to the (B, ...) ones."""
+  fields = {f: (batch_major if f == "last_value" else time_major)(getattr(ro, f))
+            for f in Rollout._fields if f != "final"}
+  return Rollout(final=jax.tree.map(batch_major, ro.final), **fields)
+
+
 def split_envs(ro: Rollout, E: int) -> Rollout:
   """A rollout of E folded environments (batch E * B) as E rollouts: (E, T, B) and (E, B) fields."""
-  tm = lambda x: jnp.moveaxis(x.reshape((x.shape[0], E, -1) + x.shape[2:]), 1, 0)
-  bm = lambda x: x.reshape((E, -1) + x.shape[1:])
-  fields = {f: (bm if f == "last_value" else tm)(getattr(ro, f))
-            for f in Rollout._fields if f != "final"}
-  return Rollout(final=jax.tree.map(bm, ro.final), **fields)
+  return _map_batch(ro, lambda x: jnp.moveaxis(x.reshape((x.shape[0], E, -1) + x.shape[2:]), 1, 0),
+                    lambda x: x.reshape((E, -1) + x.shape[1:]))
 
 
 def batch_slice(ro: Rollout, start: int, stop: int) -> Rollout:
   """Episodes start:stop of a (time-major) rollout."""
-  tm = lambda x: x[:, start:stop]
-  bm = lambda x: x[start:stop]
-  fields = {f: (bm if f == "last_value" else tm)(getattr(ro, f))
-            for f in Rollout._fields if f != "final"}
-  return Rollout(final=jax.tree.map(bm, ro.final), **fields)
+  return _map_batch(ro, lambda x: x[:, start:stop], lambda x: x[start:stop])

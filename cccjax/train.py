@@ -182,12 +182,14 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
     # Environments: the factual one (empty scene) and, with a creator, the counterfactual one.
     route = rollout.route_of_batch(world, lab)
     P = route.mask.shape[1]
-    scenes = [rollout.empty_scene(B, P, F)]  # the factual environment, beside a counterfactual one
+    scene, E = None, 1  # factual only: no scene to look up at every step
     if method.counterfactual:
       ref = route.pano[jax.random.permutation(k(10), B)] if method.use_reference else None
       cf_pano, lam = cre.create(params["creator"], route.pano, route.act, route.mask, ref, X, Xm,
                                 k(11), True)
-      scenes.append(rollout.Scene(route.nodes, cf_pano[..., :F], route.mask))
+      # The factual copy of the batch (empty scene rows), then the counterfactual one.
+      scene, E = _cat([rollout.empty_scene(B, P, F),
+                       rollout.Scene(route.nodes, cf_pano[..., :F], route.mask)]), 2
       lam_mean = jnp.sum(lam.mean(-1) * route.mask) / jnp.maximum(route.mask.sum(), 1)
       aux["lambda"] = lam_mean
       creator_loss = 0.0
@@ -207,8 +209,6 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
         creator_loss += cfg.w_adv * aux["creator_adv"]
         total += cfg.w_disc * aux["disc"]
       total += creator_loss
-    E = len(scenes)
-    scene = None if E == 1 else _cat(scenes)  # factual only: no scene to look up at every step
     per_env = env_terms(params, world, _cat([lab] * E), scene, k(1), baselines["f"][:E],
                         baselines["s"][:E], E)
     env_weight = jnp.array([1.0, cfg.w_cf_task][:E])

@@ -1075,8 +1075,7 @@ def tables(rows: list[dict], mach: dict, note: str) -> str:
 def compare(args, mach: dict, specs: list[dict]) -> int:
   """--compare REV: every train spec measured with REV's cccjax, then with the working tree's."""
   import tempfile
-  rows = [dict(what="matmul")]
-  rows = [run_child(rows[0], args.timeout_s)]
+  rows = [run_child(dict(what="matmul"), args.timeout_s)]
   with tempfile.TemporaryDirectory() as tmp:
     rev = export_revision(args.compare, tmp)
     for spec in specs:

@@ -33,15 +33,19 @@ def _finite(tree):
 
 # --- rollouts -----------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("follower,mode", [("sf", "sample"), ("seq2seq", "teacher")])
-def test_scan_rollout_equals_python_loop(setup, follower, mode):
+def _follower_on_4_episodes(setup, follower):
+  """The smoke-scale follower of `follower`, its initial parameters and 4 training episodes."""
   ds, world, _ = setup
   cfg = config.make_config(f"{follower}_base", "smoke")
-  agents = train.make_agents(cfg, len(ds.vocab), ds.feature_dim)
-  params = agents.follower.init(jax.random.key(0))
-  b = ds.splits["train"].take(np.arange(4))
+  fol = train.make_agents(cfg, len(ds.vocab), ds.feature_dim).follower
+  return fol, fol.init(jax.random.key(0)), world, ds.splits["train"].take(np.arange(4))
+
+
+@pytest.mark.parametrize("follower,mode", [("sf", "sample"), ("seq2seq", "teacher")])
+def test_scan_rollout_equals_python_loop(setup, follower, mode):
+  fol, params, world, b = _follower_on_4_episodes(setup, follower)
   X = b["tokens"]
-  run = lambda loop: rollout.follow(agents.follower, params, world, b, X, X != PAD,
+  run = lambda loop: rollout.follow(fol, params, world, b, X, X != PAD,
                                     jax.random.key(3), mode, 6, python_loop=loop)
   scanned, looped = jax.jit(lambda: run(False))(), run(True)
   for x, y in zip(jax.tree.leaves(scanned), jax.tree.leaves(looped)):
@@ -58,15 +62,11 @@ def _bitwise(a, b):
 def test_rollout_early_exit_changes_nothing(setup, follower):
   """Skipping the steps after every episode has stopped gives the fixed-horizon program's rollout
   and gradients bit for bit (the skip is taken: every episode stops well before the horizon)."""
-  ds, world, _ = setup
-  cfg = config.make_config(f"{follower}_base", "smoke")
-  agents = train.make_agents(cfg, len(ds.vocab), ds.feature_dim)
-  params = agents.follower.init(jax.random.key(0))
-  b = ds.splits["train"].take(np.arange(4))
+  fol, params, world, b = _follower_on_4_episodes(setup, follower)
   X = b["tokens"]
 
   def run(params, early_exit):
-    ro = rollout.follow(agents.follower, params, world, b, X, X != PAD, jax.random.key(5),
+    ro = rollout.follow(fol, params, world, b, X, X != PAD, jax.random.key(5),
                         "sample", 40, early_exit=early_exit)
     return losses.a2c_loss(ro)[0] + jnp.sum(ro.logp), ro
 
