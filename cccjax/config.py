@@ -8,12 +8,75 @@ every scale on every dataset.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Mapping
+import math
+import types
+import typing
+from typing import Any, Callable, Mapping
 
 from cccjax.constants import LAMBDA_LOGITS
 
 FOLLOWERS = ("seq2seq", "sf", "rcm")
 SCALES = ("smoke", "cpu", "paper")
+
+
+_CHOICES = dict(disc_loss=("bce", "difference"), creator_logit=LAMBDA_LOGITS,
+                prng_impl=("rbg", "threefry2x32", "unsafe_rbg"), instructions=("paired", "unrelated"),
+                follower=FOLLOWERS, scale=SCALES)
+
+_Bound = tuple[str, Callable[[Any], bool]]
+_AT_LEAST_1: _Bound = ("an integer >= 1", lambda v: v >= 1)
+_POSITIVE: _Bound = ("a finite number > 0", lambda v: v > 0)
+_NON_NEGATIVE: _Bound = ("a finite number >= 0", lambda v: v >= 0)
+_FRACTION: _Bound = ("a number in [0, 1)", lambda v: 0 <= v < 1)
+# Range of every numeric field; None (where the annotation allows it) means the scale's value.
+_BOUNDS: dict[str, _Bound] = dict(
+    # numpy's generators take non-negative seeds and jax keys 32-bit ones.
+    seed=("an integer in [0, 2**31)", lambda v: 0 <= v < 2**31),
+    steps=_AT_LEAST_1, batch=_AT_LEAST_1, lr=_POSITIVE, clip_norm=_POSITIVE,
+    il_weight=_NON_NEGATIVE, il_weight_aug=_NON_NEGATIVE, w_cycle=_NON_NEGATIVE,
+    w_cf_task=_NON_NEGATIVE, w_l2=_NON_NEGATIVE, w_adv=_NON_NEGATIVE, w_disc=_NON_NEGATIVE,
+    env_dropout=_FRACTION, baseline_momentum=_FRACTION)
+
+
+class ConfigError(ValueError):
+  """A field of the wrong type, out of range or not one of its choices."""
+
+  def __init__(self, what: str, field: str, value: Any, expected: str):
+    super().__init__(f"{what} {field}={value!r}: expected {expected}")
+    self.field, self.value, self.expected = field, value, expected
+
+
+def _type_ok(value, kind) -> bool:
+  if kind is float:  # an integer is a number too; a bool is not
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+  if kind is int:
+    return isinstance(value, int) and not isinstance(value, bool)
+  return isinstance(value, kind)
+
+
+def _check_fields(obj, bounds: Mapping[str, _Bound], what: str) -> None:
+  """Every field of a frozen dataclass against its annotation, its bound and its choices; a
+  ConfigError names the field, the value and what is expected. Integers in float fields become
+  floats (config.json then records one type)."""
+  hints = typing.get_type_hints(type(obj))
+  for f in dataclasses.fields(obj):
+    value, kind = getattr(obj, f.name), hints[f.name]
+    kinds = typing.get_args(kind) if isinstance(kind, types.UnionType) else (kind,)
+    if value is None and type(None) in kinds:
+      continue
+    kinds = tuple(k for k in kinds if k is not type(None))
+    if not any(_type_ok(value, k) for k in kinds):
+      names = " or ".join(k.__name__ for k in kinds) + (" or None" if len(kinds) < len(
+          typing.get_args(kind)) else "")
+      raise ConfigError(what, f.name, value, names)
+    if isinstance(value, float) and not math.isfinite(value):
+      raise ConfigError(what, f.name, value, "a finite number")
+    if f.name in bounds and not bounds[f.name][1](value):
+      raise ConfigError(what, f.name, value, bounds[f.name][0])
+    if f.name in _CHOICES and value not in _CHOICES[f.name]:
+      raise ConfigError(what, f.name, value, f"one of {_CHOICES[f.name]}")
+    if float in kinds and not isinstance(value, float):
+      object.__setattr__(obj, f.name, float(value))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -29,6 +92,9 @@ class Method:
   creator_l2: bool = True  # L_ℓ2 in the creator loss (Eq. 12)
   creator_adv: bool = True  # L_adv in the creator loss (and a discriminator to fool)
   bt: bool = False  # back-translation: a frozen speaker labels sampled paths (REFERENCE B3)
+
+  def __post_init__(self):
+    _check_fields(self, {}, "method field")
 
   @property
   def any_cycle(self) -> bool:
@@ -87,10 +153,6 @@ SCALE_SETTINGS: dict[str, Scale] = {
 }
 
 
-_CHOICES = dict(disc_loss=("bce", "difference"), creator_logit=LAMBDA_LOGITS,
-                prng_impl=("rbg", "threefry2x32", "unsafe_rbg"), instructions=("paired", "unrelated"))
-
-
 @dataclasses.dataclass(frozen=True)
 class Config:
   """Everything a run needs besides the data; serialised into the run directory."""
@@ -123,9 +185,7 @@ class Config:
   instructions: str = "paired"
 
   def __post_init__(self):
-    for name, valid in _CHOICES.items():
-      if getattr(self, name) not in valid:
-        raise ValueError(f"config field {name}={getattr(self, name)!r}: expected one of {valid}")
+    _check_fields(self, _BOUNDS, "config field")
 
   @property
   def rl(self) -> bool:

@@ -8,7 +8,9 @@ missing, never estimated.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
+import functools
 import io
 import os
 import shutil
@@ -31,6 +33,23 @@ def spice_available() -> bool:
       os.path.join(lib, "stanford-corenlp-3.6.0.jar"))
 
 
+@functools.lru_cache(maxsize=1)
+def _meteor():
+  """One METEOR server per process: each start loads its Java paraphrase tables (about 10 s).
+  It keeps nothing between EVAL requests, so sharing it changes no score."""
+  from pycocoevalcap.meteor.meteor import Meteor
+  with contextlib.redirect_stdout(io.StringIO()):
+    meteor = Meteor()
+  atexit.register(_stop_meteor, meteor)
+  return meteor
+
+
+def _stop_meteor(meteor) -> None:
+  meteor.meteor_p.stdin.close()
+  meteor.meteor_p.kill()
+  meteor.meteor_p.wait()
+
+
 def caption_metrics(references: Mapping[str, Sequence[str]],
                     hypotheses: Mapping[str, str]) -> dict[str, float | None]:
   """Corpus-level scores; references: id -> human instructions, hypotheses: id -> generated."""
@@ -50,8 +69,7 @@ def caption_metrics(references: Mapping[str, Sequence[str]],
     out["cider"] = float(Cider().compute_score(gts, res)[0])
     out["rouge_l"] = float(Rouge().compute_score(gts, res)[0])
     if shutil.which("java"):
-      from pycocoevalcap.meteor.meteor import Meteor
-      out["meteor"] = float(Meteor().compute_score(gts, res)[0])
+      out["meteor"] = float(_meteor().compute_score(gts, res)[0])
     else:
       warnings.warn("METEOR skipped: no Java runtime found (install a JRE, e.g. default-jre-headless)")
       out["meteor"] = None

@@ -65,24 +65,32 @@ def make_optimizer(cfg: Config) -> optax.GradientTransformation:
 
 def init_state(cfg: Config, agents: Agents, key: jax.Array | None = None,
                mesh: jax.sharding.Mesh | None = None) -> TrainState:
-  """Initial parameters, optimizer state and baselines, from `cfg.seed` (jitted: eager init of
-  the LSTMs is slow on CPU), replicated over `mesh` (default: every device) as the train step
-  returns them, so its first call and every later one share one compiled entry."""
+  """Initial parameters, optimizer state and baselines, from `cfg.seed`, replicated over `mesh`
+  (default: every device) as the train step returns them, so its first call and every later one
+  share one compiled entry. Each agent's init is its own program (eager init of the LSTMs is slow
+  on CPU): presets that share a speaker, creator or discriminator compile it once."""
   mesh = parallel.make_mesh() if mesh is None else mesh
   key = jax.random.key(cfg.seed, impl=cfg.prng_impl) if key is None else key
-  init = jax.jit(_init_state, static_argnums=(0, 1), out_shardings=parallel.replicated(mesh))
-  return init(cfg, agents, parallel.replicate(mesh, key))
-
-
-def _init_state(cfg: Config, agents: Agents, key: jax.Array) -> TrainState:
-  init_key, base_key = jax.random.split(key)
-  params = {a: getattr(agents, a).init(jax.random.fold_in(init_key, i))
+  replicated = parallel.replicated(mesh)
+  init_key, base_key = jax.random.split(parallel.replicate(mesh, key))
+  params = {a: _init_agent(getattr(agents, a), jax.random.fold_in(init_key, i), replicated)
             for i, a in enumerate(AGENTS)}
+  return jax.jit(_init_rest, static_argnums=0, out_shardings=replicated)(cfg, params, base_key)
+
+
+def _init_agent(agent, key: jax.Array, sharding) -> Any:
+  return jax.jit(_agent_init, static_argnums=0, out_shardings=sharding)(agent, key)
+
+
+def _agent_init(agent, key: jax.Array) -> Any:
+  return agent.init(key)
+
+
+def _init_rest(cfg: Config, params: dict, key: jax.Array) -> TrainState:
   zeros = lambda *s: jnp.zeros(s, jnp.float32)
   baselines = dict(f=zeros(2), s=zeros(2), u=zeros(), nf=zeros(2), ns=zeros(2), nu=zeros())
   return TrainState(step=jnp.zeros((), jnp.int32), params=params,
-                    opt_state=make_optimizer(cfg).init(params), baselines=baselines,
-                    key=base_key)
+                    opt_state=make_optimizer(cfg).init(params), baselines=baselines, key=key)
 
 
 def _by_env(x, E: int):

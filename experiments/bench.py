@@ -58,7 +58,8 @@ import time
 
 import numpy as np
 
-DEFAULT_CACHE = os.path.join(os.path.expanduser("~"), ".cache", "cccjax")
+from experiments.cli import DEFAULT_CACHE
+
 PRESETS = ("sf_base", "rcm_base", "sf_ccc", "seq2seq_ccc")
 SCALES = ("cpu", "paper")
 BATCHES = (8, 32, 64)

@@ -23,13 +23,9 @@ import numpy as np
 
 from cccjax import baselines, evaluate, metrics, sim
 from cccjax.data import dataset as dataset_lib
+from experiments.cli import DEFAULT_CACHE, UsageError, int_at_least
 
-DEFAULT_CACHE = os.path.join(os.path.expanduser("~"), ".cache", "cccjax")
 METRIC_KEYS = ("ne", "sr", "osr", "spl", "tl", "ndtw", "sdtw", "cls", "n")
-
-
-class UsageError(Exception):
-  """Bad command-line input: reported as one line, exit code 2."""
 
 
 def parse_args(argv):
@@ -46,7 +42,7 @@ def parse_args(argv):
   p.add_argument("--split", default="val_unseen")
   p.add_argument("--out", help="trajectory file to write (with --agent)")
   p.add_argument("--metrics-out", dest="metrics_out", help="metrics JSON to write")
-  p.add_argument("--seed", type=int, default=0)
+  p.add_argument("--seed", type=int_at_least(0), default=0)
   p.add_argument("--cache_dir", default=DEFAULT_CACHE)
   return p.parse_args(argv)
 

@@ -14,23 +14,22 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import fcntl
 import json
 import math
 import os
 import platform
+import socket
 import sys
 import time
 
 import numpy as np
 
-DEFAULT_CACHE = os.path.join(os.path.expanduser("~"), ".cache", "cccjax")
+from experiments.cli import DEFAULT_CACHE, UsageError, int_at_least
+
 RESULT_KEYS = ("sr", "spl", "ne", "osr", "tl", "ndtw")
 TEXT_KEYS = ("bleu1", "bleu4", "cider", "meteor", "rouge_l", "spice")
 FORMAT_VERSION = 1
-
-
-class UsageError(Exception):
-  """Bad input from the command line: one clear line, exit code 2, nothing overwritten."""
 
 
 def parse_args(argv):
@@ -44,18 +43,18 @@ def parse_args(argv):
                  help="feature store path, 'none' (angle features only) or 'auto'")
   p.add_argument("--scale", choices=SCALES, default="cpu")
   p.add_argument("--seed", type=int, default=0)
-  p.add_argument("--world_seed", type=int, default=0, help="seed of the synthetic world")
+  p.add_argument("--world_seed", type=int_at_least(0), default=0, help="seed of the synthetic world")
   p.add_argument("--workdir", help="run directory (default: runs/<preset>-<scale>-seed<seed>)")
   p.add_argument("--steps", type=int, help="training steps (default: the scale's)")
-  p.add_argument("--ckpt_every", type=int, help="steps between checkpoints (default: min(eval, 200))")
+  p.add_argument("--ckpt_every", type=int_at_least(1), help="steps between checkpoints (default: min(eval, 200))")
   p.add_argument("--cache_dir", default=DEFAULT_CACHE)
   p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
                  help="config overrides, e.g. --set lr=3e-4 w_cycle=0.5")
   p.add_argument("--no-progress", dest="progress", action="store_false")
   g = p.add_argument_group("many machines (jax.distributed; one process per machine)")
   g.add_argument("--coordinator_address", help="host:port of process 0, e.g. 10.0.0.1:12355")
-  g.add_argument("--num_processes", type=int, help="processes in all")
-  g.add_argument("--process_id", type=int, help="this process, 0 .. num_processes - 1")
+  g.add_argument("--num_processes", type=int_at_least(1), help="processes in all")
+  g.add_argument("--process_id", type=int_at_least(0), help="this process, 0 .. num_processes - 1")
   return p.parse_args(argv)
 
 
@@ -80,11 +79,14 @@ def list_presets() -> str:
 
 def _parse_overrides(items) -> dict:
   from cccjax.config import Config
-  fixed = ("preset", "follower", "method", "scale")
+  fixed = ("preset", "follower", "method", "scale", "seed", "steps")  # options of their own
   allowed = sorted(f.name for f in dataclasses.fields(Config) if f.name not in fixed)
   out = {}
   for item in items:
     name, sep, value = item.partition("=")
+    if sep and name in fixed:
+      how = "the preset sets it" if name in ("follower", "method") else f"use --{name}"
+      raise UsageError(f"--set {item!r}: not a --set field ({how})")
     if not sep or name not in allowed:
       raise UsageError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {allowed}")
     try:
@@ -101,8 +103,10 @@ def build_config(args):
   try:
     return config_lib.make_config(args.preset, args.scale, seed=args.seed, steps=args.steps,
                                   **_parse_overrides(args.set))
-  except (TypeError, ValueError) as e:  # a field of the wrong type or an unknown choice
-    raise UsageError(f"--set {' '.join(args.set)}: {e}") from None
+  except config_lib.ConfigError as e:  # a field of the wrong type, out of range or no choice
+    typed = dict(item.partition("=")[::2] for item in args.set)  # the value as it was typed
+    given = f"--{e.field} {e.value}" if e.field not in typed else f"--set {e.field}={typed[e.field]}"
+    raise UsageError(f"{given}: expected {e.expected}") from None
 
 
 def resolve_data(args, cfg) -> dict:
@@ -156,12 +160,20 @@ def device_info() -> dict:
               xla_flags=os.environ.get("XLA_FLAGS", ""))
 
 
+def refuse_foreign_dir(workdir: str) -> None:
+  """A file, or a directory that holds something other than a run, is never written to."""
+  if os.path.exists(workdir) and not os.path.isdir(workdir):
+    raise UsageError(f"--workdir {workdir}: a file, not a directory")
+  if os.path.isdir(workdir) and not os.path.exists(os.path.join(workdir, "config.json")) and \
+      set(os.listdir(workdir)) - {LOCK_FILE}:
+    raise UsageError(f"--workdir {workdir}: not empty and not a run directory (no config.json)")
+
+
 def check_run_dir(workdir: str, record: dict) -> bool:
   """True when resuming. A directory from another preset, scale, seed, data or version is refused."""
+  refuse_foreign_dir(workdir)
   path = os.path.join(workdir, "config.json")
   if not os.path.exists(path):
-    if os.path.isdir(workdir) and os.listdir(workdir):
-      raise UsageError(f"--workdir {workdir}: not empty and not a run directory (no config.json)")
     return False
   with open(path) as f:
     old = json.load(f)
@@ -175,6 +187,69 @@ def check_run_dir(workdir: str, record: dict) -> bool:
     raise UsageError(f"--workdir {workdir}: written by cccjax {old['versions']['cccjax']}"
                      f" (format {old['versions']['format']}); this is {record['versions']['cccjax']}")
   return True
+
+
+LOCK_FILE = "run.lock"
+
+
+class RunLock:
+  """An exclusive OS lock on a run directory, held while the run lives. The kernel drops it when
+  the process ends, SIGKILL included, so no lock is ever left stale. The file names the holder."""
+
+  def __init__(self, workdir: str):
+    os.makedirs(workdir, exist_ok=True)
+    self.path = os.path.join(workdir, LOCK_FILE)
+    self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+      fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+      holder = read_lock_holder(self.path) or {}
+      os.close(self.fd)
+      raise UsageError(f"--workdir {workdir}: in use by a live run (pid {holder.get('pid', '?')} on"
+                       f" host {holder.get('host', '?')}); wait for it to end or use another"
+                       " --workdir") from None
+    self.holder = dict(pid=os.getpid(), host=socket.gethostname(), run_id=os.urandom(8).hex())
+    os.ftruncate(self.fd, 0)
+    os.pwrite(self.fd, json.dumps(self.holder).encode(), 0)
+    os.fsync(self.fd)
+
+  def close(self) -> None:
+    os.close(self.fd)  # releases the lock
+
+
+def read_lock_holder(path: str) -> dict | None:
+  try:
+    with open(path) as f:
+      return json.load(f)
+  except (OSError, json.JSONDecodeError):  # none yet, or the holder is still writing it
+    return None
+
+
+def hold_run_dir(workdir: str) -> RunLock | None:
+  """Process 0 locks the run directory; every other process of the run takes its outcome and,
+  where it sees the same directory (a shared filesystem), checks that process 0's run holds it."""
+  import jax
+  from cccjax import parallel
+  lock, refusal = None, ""
+  if parallel.is_primary():
+    try:
+      lock = RunLock(workdir)
+    except UsageError as err:
+      refusal = str(err)
+  if jax.process_count() == 1:
+    if refusal:
+      raise UsageError(refusal)
+    return lock
+  run_id = bytes.fromhex(lock.holder["run_id"]) if lock else bytes(8)
+  run_id = parallel.broadcast(np.frombuffer(run_id, np.int32)).astype(np.int32).tobytes().hex()
+  if run_id == bytes(8).hex():
+    raise UsageError(refusal or f"--workdir {workdir}: process 0 could not lock the run directory")
+  if lock is None:
+    holder = read_lock_holder(os.path.join(workdir, LOCK_FILE))
+    if holder is not None and holder.get("run_id") != run_id:
+      raise UsageError(f"--workdir {workdir}: held by another run (pid {holder.get('pid')} on host"
+                       f" {holder.get('host')}), not by this run's process 0")
+  return lock
 
 
 class MetricsLog:
@@ -231,6 +306,30 @@ def batch_indices(seed: int, step: int, n: int, size: int, stream: int) -> np.nd
 
 
 def train(args, cfg, data: dict) -> dict:
+  from cccjax import parallel
+
+  t_start = time.time()
+  mesh = parallel.make_mesh()
+  try:
+    parallel.check_divisible(mesh, cfg.batch_size, "batch size")
+    parallel.check_divisible(mesh, cfg.s.unlabeled_batch, "unlabeled batch size")
+  except ValueError as err:
+    raise UsageError(str(err)) from None
+  workdir = args.workdir or os.path.join("runs", f"{cfg.preset}-{cfg.scale}-seed{cfg.seed}")
+  refuse_foreign_dir(workdir)  # before the lock file goes in
+  new_dir = not os.path.exists(workdir)
+  lock = hold_run_dir(workdir)
+  try:
+    return _train_holding(args, cfg, data, mesh, workdir, t_start)
+  finally:
+    if lock is not None:
+      if new_dir and os.listdir(workdir) == [LOCK_FILE]:  # failed before writing anything
+        os.remove(lock.path)
+        os.rmdir(workdir)
+      lock.close()
+
+
+def _train_holding(args, cfg, data, mesh, workdir, t_start) -> dict:
   import jax
   import jax.numpy as jnp
   from cccjax import checkpoint, evaluate, parallel, sim
@@ -238,26 +337,16 @@ def train(args, cfg, data: dict) -> dict:
   from cccjax.data import dataset as dataset_lib, r2r
   from cccjax.models import param_count
 
-  t_start = time.time()
-  mesh = parallel.make_mesh()
   primary = parallel.is_primary()  # writes config.json, metrics.jsonl, plots and results
-  try:
-    parallel.check_divisible(mesh, cfg.batch_size, "batch size")
-    parallel.check_divisible(mesh, cfg.s.unlabeled_batch, "unlabeled batch size")
-  except ValueError as err:
-    raise UsageError(str(err)) from None
   ds = dataset_lib.load_dataset(data["root"], splits=("train", "val_seen", "val_unseen"),
                                 features=data["features"], cache_dir=args.cache_dir)
-  workdir = args.workdir or os.path.join("runs", f"{cfg.preset}-{cfg.scale}-seed{cfg.seed}")
   record = dict(config=cfg.to_json(), data=data, feature_dim=ds.feature_dim,
                 versions=versions(), device=device_info())
   resuming = check_run_dir(workdir, record)
   parallel.sync("run_dir_checked")  # every process has looked before process 0 writes
-  if primary:
-    os.makedirs(workdir, exist_ok=True)
-    if not resuming:
-      with open(os.path.join(workdir, "config.json"), "w") as f:
-        json.dump(record, f, indent=1, sort_keys=True)
+  if primary and not resuming:
+    with open(os.path.join(workdir, "config.json"), "w") as f:
+      json.dump(record, f, indent=1, sort_keys=True)
 
   if cfg.instructions == "unrelated":
     ds = unrelated_instructions(ds, cfg.seed)

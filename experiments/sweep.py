@@ -20,6 +20,7 @@ import sys
 import numpy as np
 
 from experiments import run as run_cli
+from experiments.cli import int_at_least
 
 FOLLOWER = ("sr", "spl", "ne", "osr", "tl", "ndtw")
 SPEAKER = ("bleu1", "bleu4", "cider", "meteor", "rouge_l")
@@ -29,9 +30,9 @@ def parse_args(argv):
   p = argparse.ArgumentParser(prog="python -m experiments.sweep", description=__doc__)
   p.add_argument("--preset", default="sf_ccc")
   p.add_argument("--presets", nargs="*", help="several presets, or 'table1' / 'table4'")
-  p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+  p.add_argument("--seeds", nargs="+", type=int_at_least(0), default=[0, 1, 2])
   p.add_argument("--scale", default="cpu")
-  p.add_argument("--steps", type=int)
+  p.add_argument("--steps", type=int_at_least(1))
   p.add_argument("--split", default="val_unseen")
   p.add_argument("--out", default=os.path.join("runs", "sweep"))
   p.add_argument("--check-repeat", dest="check_repeat", action="store_true")

@@ -1,6 +1,9 @@
 """Shared fixtures: the real R2R data (skipped when absent) and its graphs, loaded once."""
 
+import gc
 import os
+import resource
+import sys
 import warnings
 
 import pytest
@@ -87,3 +90,20 @@ def tiny_world_dir(tmp_path_factory):
 def tiny_world(tiny_world_dir, tmp_path_factory):
   from cccjax.data import dataset
   return dataset.load_dataset(tiny_world_dir, cache_dir=str(tmp_path_factory.mktemp("tw-cache")))
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _release_compiled_programs():
+  """A file's compiled programs and arrays are dropped when its tests are done (the persistent
+  cache keeps them on disk): the pytest process stays small however many files run."""
+  yield
+  if "jax" in sys.modules:
+    sys.modules["jax"].clear_caches()
+  gc.collect()
+
+
+def pytest_terminal_summary(terminalreporter):
+  """Peak memory beside pytest's own time: a change that doubles either shows in every log."""
+  rss = lambda who: resource.getrusage(who).ru_maxrss / 2**20  # KiB -> GiB
+  terminalreporter.write_line(f"peak RSS: pytest process {rss(resource.RUSAGE_SELF):.2f} GiB,"
+                              f" largest subprocess {rss(resource.RUSAGE_CHILDREN):.2f} GiB")

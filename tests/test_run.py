@@ -1,9 +1,11 @@
 """experiments.run and experiments.eval end to end at the smoke scale: resume after SIGKILL is
 bitwise identical, bad input exits 2 without overwriting, a run directory rebuilds its agents."""
 
+import dataclasses
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -13,6 +15,8 @@ import pytest
 
 from experiments import eval as eval_cli
 from experiments import run as run_cli
+from experiments import sweep as sweep_cli
+from tools import convert_features as convert_cli
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STEPS = 8  # smoke: checkpoints every 3 steps and at the end, evaluations every 3
@@ -28,16 +32,49 @@ def _run(cmd, **kw):
   return subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=900, **kw)
 
 
+def _holder(workdir, proc, timeout=600):
+  """The lock file's holder once `proc` holds `workdir`."""
+  deadline = time.time() + timeout
+  while time.time() < deadline and proc.poll() is None:
+    holder = run_cli.read_lock_holder(str(workdir / run_cli.LOCK_FILE))
+    if holder and holder["pid"] == proc.pid:
+      return holder
+    time.sleep(0.05)
+  raise AssertionError(f"process {proc.pid} never held {workdir} (exit code {proc.poll()})")
+
+
 @pytest.fixture(scope="module")
 def uninterrupted(tiny_world_dir, tmp_path_factory):
+  """A run, and a second start of the same command while it lives. The sigkill test below
+  compares a killed-and-resumed run with this one bit for bit: the second start changed nothing."""
   base = tmp_path_factory.mktemp("run")
-  out = _run(_cmd(base / "a", tiny_world_dir, base / "cache"))
-  assert out.returncode == 0, out.stderr[-3000:]
-  return base / "a", base
+  proc = subprocess.Popen(_cmd(base / "a", tiny_world_dir, base / "cache"), cwd=REPO, text=True,
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+  try:
+    holder = _holder(base / "a", proc)
+    second = _run(_cmd(base / "a", tiny_world_dir, base / "cache"))
+    alive_after_second = proc.poll() is None
+    _, err = proc.communicate(timeout=900)
+  finally:
+    proc.kill()
+  assert proc.returncode == 0, err[-3000:]
+  return base / "a", base, dict(holder=holder, second=second, alive=alive_after_second)
+
+
+def test_a_second_run_on_a_live_directory_exits_2(uninterrupted):
+  ref, _, start = uninterrupted
+  second, holder = start["second"], start["holder"]
+  assert start["alive"], "the first run ended before the second was refused"
+  assert second.returncode == 2, second.stderr[-2000:]
+  assert (f"--workdir {ref}: in use by a live run (pid {holder['pid']} on host {holder['host']})"
+          in second.stderr)
+  assert holder["host"] == socket.gethostname()
+  rows = [json.loads(line) for line in (ref / "metrics.jsonl").read_text().splitlines()]
+  assert len({(r["step"], r["kind"]) for r in rows}) == len(rows)  # every row written once
 
 
 def test_resume_after_sigkill_is_bitwise_identical(uninterrupted, tiny_world_dir):
-  ref, base = uninterrupted
+  ref, base, _ = uninterrupted
   workdir = base / "b"
   proc = subprocess.Popen(_cmd(workdir, tiny_world_dir, base / "cache"), cwd=REPO,
                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -50,6 +87,8 @@ def test_resume_after_sigkill_is_bitwise_identical(uninterrupted, tiny_world_dir
   assert proc.poll() is None, "the run ended before it could be killed"
   proc.send_signal(signal.SIGKILL)
   proc.wait()
+  # The killed run's lock file stays behind, naming it; the kernel released the lock itself.
+  assert run_cli.read_lock_holder(str(workdir / run_cli.LOCK_FILE))["pid"] == proc.pid
   steps_at_kill = sorted(int(p.name) for p in ckpt.iterdir() if p.name.isdigit())
   assert steps_at_kill and steps_at_kill[-1] < STEPS
   out = _run(_cmd(workdir, tiny_world_dir, base / "cache"))
@@ -71,7 +110,7 @@ def test_resume_after_sigkill_is_bitwise_identical(uninterrupted, tiny_world_dir
 
 
 def test_eval_rebuilds_agents_from_the_run_directory(uninterrupted, tmp_path, capsys):
-  ref, base = uninterrupted
+  ref, base, _ = uninterrupted
   traj, caps, met = tmp_path / "traj.json", tmp_path / "caps.json", tmp_path / "m.json"
   rc = eval_cli.main(["--run", str(ref), "--split", "val_unseen", "--checkpoint", "latest",
                       "--out", str(traj), "--captions-out", str(caps), "--metrics-out", str(met),
@@ -98,7 +137,7 @@ def test_eval_rebuilds_agents_from_the_run_directory(uninterrupted, tmp_path, ca
 
 def test_creator_probe_splits_the_push_on_lambda_by_term(uninterrupted, tmp_path, capsys):
   from experiments import creator_probe
-  ref, base = uninterrupted
+  ref, base, _ = uninterrupted
   out = tmp_path / "probe.json"
   assert creator_probe.main(["--run", str(ref), "--batches", "1", "--out", str(out),
                              "--cache_dir", str(base / "cache")]) == 0
@@ -117,7 +156,7 @@ def test_creator_probe_splits_the_push_on_lambda_by_term(uninterrupted, tmp_path
 
 
 def test_run_directory_of_another_preset_is_refused(uninterrupted, tiny_world_dir, capsys):
-  ref, base = uninterrupted
+  ref, base, _ = uninterrupted
   before = (ref / "metrics.jsonl").read_text()
   rc = run_cli.main(["--preset", "sf_base", "--scale", "smoke", "--steps", str(STEPS),
                      "--workdir", str(ref), "--data_dir", tiny_world_dir,
@@ -128,7 +167,7 @@ def test_run_directory_of_another_preset_is_refused(uninterrupted, tiny_world_di
 
 
 def test_features_of_another_dimension_are_refused(uninterrupted, tmp_path, capsys):
-  ref, base = uninterrupted
+  ref, base, _ = uninterrupted
   rc = eval_cli.main(["--run", str(ref), "--features", "none", "--cache_dir",
                       str(base / "cache")])
   assert rc == 2 and "features of dimension 0" in capsys.readouterr().err
@@ -164,10 +203,62 @@ def test_bad_command_lines_exit_2(tmp_path, capsys):
   assert run_cli.main(["--set", "bogus=1"]) == 2
   assert "FIELD one of" in capsys.readouterr().err
   assert run_cli.main(["--set", "creator_logit=sigmoid"]) == 2
-  assert "creator_logit='sigmoid': expected one of ('centred', 'paper')" in capsys.readouterr().err
+  assert "--set creator_logit=sigmoid: expected one of ('centred', 'paper')" in capsys.readouterr().err
   assert run_cli.main(["--list"]) == 0
   listing = capsys.readouterr().out
   assert "Table 4" in listing and "Supp. Table 5" in listing and len(listing.splitlines()) == 17
+
+
+# Every Config field a command line can set: (a value of the wrong type, an out-of-range value or
+# an unknown choice). Fields set by the preset (follower, method) have no command-line form.
+BAD_VALUES = dict(
+    seed=("1.5", "-1"), steps=("two", "0"), batch=("2.5", "0"), lr=("fast", "0"),
+    il_weight=("true", "-0.2"), il_weight_aug=("[1]", "-1"), w_cycle=("null", "-1"),
+    w_cf_task=("one", "-1e-3"), w_l2=("false", "NaN"), w_adv=("{}", "-1"), w_disc=("x", "Infinity"),
+    clip_norm=("big", "0"), env_dropout=("half", "1"), baseline_momentum=("0.9.1", "1.5"),
+    creator_logit=("3", "sigmoid"), disc_loss=("1", "hinge"), prng_impl=("0", "philox"),
+    instructions=("true", "shuffled"))
+OWN_OPTION = ("seed", "steps")
+BAD_OPTIONS = (["--ckpt_every", "0"], ["--ckpt_every", "often"], ["--world_seed", "-1"],
+               ["--num_processes", "0"], ["--process_id", "-1"], ["--scale", "huge"],
+               ["--data", "coco"])
+
+
+def _exit_code(main, argv):
+  try:
+    return main(argv)
+  except SystemExit as e:  # argparse's usage errors
+    return e.code
+
+
+def test_every_bad_value_exits_2_before_anything_is_written(tiny_world_dir, tmp_path, capsys):
+  from cccjax.config import Config
+  settable = {f.name for f in dataclasses.fields(Config)} - {"preset", "follower", "method",
+                                                            "scale"}
+  assert set(BAD_VALUES) == settable, "a Config field without bad values to try"
+  cases = []
+  for field, values in BAD_VALUES.items():
+    for value in values:
+      cases.append([f"--{field}", value] if field in OWN_OPTION else ["--set", f"{field}={value}"])
+  cases += BAD_OPTIONS
+  base = ["--scale", "smoke", "--data_dir", tiny_world_dir, "--cache_dir", str(tmp_path / "cache"),
+          "--workdir", str(tmp_path / "w")]
+  for case in cases:
+    assert _exit_code(run_cli.main, base + case) == 2, case
+    err = capsys.readouterr().err.strip().splitlines()
+    # One line naming the option and the value (argparse adds its usage line first).
+    assert case[0] in err[-1] and case[1].split("=")[-1] in err[-1], (case, err)
+    assert "expected" in err[-1] or "invalid" in err[-1], (case, err)
+    assert not (tmp_path / "w").exists() and not (tmp_path / "cache").exists(), case
+  (tmp_path / "file").write_text("")
+  assert run_cli.main(base[:-1] + [str(tmp_path / "file")]) == 2
+  assert "a file, not a directory" in capsys.readouterr().err
+  for main, argv in ((eval_cli.main, ["--agent", "stop", "--seed", "-1"]),
+                     (sweep_cli.main, ["--steps", "0"]), (sweep_cli.main, ["--seeds", "0", "-2"]),
+                     (convert_cli.main, ["--tsv", "x", "--out", str(tmp_path / "f"), "--dim", "0"])):
+    assert _exit_code(main, argv) == 2, argv
+    assert "expected an integer >=" in capsys.readouterr().err, argv
+  print(f"{len(cases) + 5} bad command lines tried")
 
 
 def test_non_finite_loss_stops_with_the_last_checkpoint_intact(tiny_world_dir, tmp_path):

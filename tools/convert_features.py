@@ -32,6 +32,7 @@ from tqdm import tqdm
 from cccjax.constants import NUM_VIEWS
 from cccjax.data.features import (STORE_DTYPES, FeatureStoreError, StoreWriter,
                                   check_store_target, key)
+from experiments.cli import int_at_least
 
 FIELDS = ("scanId", "viewpointId", "image_w", "image_h", "vfov", "features")
 EXIT_OK = 0
@@ -337,7 +338,7 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
   p.add_argument("--out", required=True, help="store directory to create")
   p.add_argument("--connectivity", help="connectivity dir: check rows against included viewpoints")
   p.add_argument("--dtype", choices=STORE_DTYPES, default="float16", help="store dtype")
-  p.add_argument("--dim", type=int, default=2048, help="feature dim per view (2048: ResNet-152)")
+  p.add_argument("--dim", type=int_at_least(1), default=2048, help="feature dim per view (2048: ResNet-152)")
   p.add_argument("--overwrite", action="store_true", help="replace an existing store at --out")
   p.add_argument("--allow-missing", action="store_true",
                  help="graph coverage gaps become warnings; rows unknown to the graphs are skipped")
