@@ -71,7 +71,11 @@ def _compilation_cache(tmp_path_factory):
   """One persistent XLA cache per test session: identical programs (the same preset in a test
   and in a run subprocess) compile once."""
   import jax
-  path = str(tmp_path_factory.mktemp("xla-cache"))
+  if os.environ.get("PYTEST_XDIST_WORKER"):  # parallel workers: one cache for all of them
+    path = str(tmp_path_factory.getbasetemp().parent / "xla-cache")
+    os.makedirs(path, exist_ok=True)
+  else:
+    path = str(tmp_path_factory.mktemp("xla-cache"))
   jax.config.update("jax_compilation_cache_dir", path)
   jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
   jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
@@ -92,18 +96,59 @@ def tiny_world(tiny_world_dir, tmp_path_factory):
   return dataset.load_dataset(tiny_world_dir, cache_dir=str(tmp_path_factory.mktemp("tw-cache")))
 
 
+@pytest.fixture(scope="session")
+def smoke_step(tiny_world):
+  """(preset, **overrides) -> (cfg, agents, jitted train_step) at the smoke scale, built once per
+  session: every file that trains a preset shares its trace and its compile."""
+  from cccjax import config, train
+  built = {}
+
+  def get(preset, **overrides):
+    key = (preset, tuple(sorted(overrides.items())))
+    if key not in built:
+      cfg = config.make_config(preset, "smoke", **overrides)
+      agents = train.make_agents(cfg, len(tiny_world.vocab), tiny_world.feature_dim)
+      built[key] = cfg, agents, train.make_train_step(cfg, agents)
+    return built[key]
+  return get
+
+
 @pytest.fixture(scope="module", autouse=True)
-def _release_compiled_programs():
-  """A file's compiled programs and arrays are dropped when its tests are done (the persistent
-  cache keeps them on disk): the pytest process stays small however many files run."""
+def _release_memory():
+  """What a file's tests leave is freed and the compiler's freed heap returned to the OS."""
   yield
-  if "jax" in sys.modules:
-    sys.modules["jax"].clear_caches()
   gc.collect()
+  if "cccjax.train" in sys.modules:
+    sys.modules["cccjax.train"].release_host_memory()
+
+
+def _peak_rss() -> tuple[float, float]:
+  """GiB: this process's peak resident memory and its largest finished subprocess's."""
+  rss = lambda who: resource.getrusage(who).ru_maxrss / 2**20  # KiB -> GiB
+  return rss(resource.RUSAGE_SELF), rss(resource.RUSAGE_CHILDREN)
+
+
+_WORKER_RSS: list[tuple[float, float]] = []
+
+
+def pytest_sessionfinish(session):
+  if hasattr(session.config, "workeroutput"):  # a parallel worker reports to the controller
+    session.config.workeroutput["peak_rss"] = _peak_rss()
+
+
+@pytest.hookimpl(optionalhook=True)
+def pytest_testnodedown(node, error):
+  if "peak_rss" in getattr(node, "workeroutput", {}):
+    _WORKER_RSS.append(tuple(node.workeroutput["peak_rss"]))
 
 
 def pytest_terminal_summary(terminalreporter):
   """Peak memory beside pytest's own time: a change that doubles either shows in every log."""
-  rss = lambda who: resource.getrusage(who).ru_maxrss / 2**20  # KiB -> GiB
-  terminalreporter.write_line(f"peak RSS: pytest process {rss(resource.RUSAGE_SELF):.2f} GiB,"
-                              f" largest subprocess {rss(resource.RUSAGE_CHILDREN):.2f} GiB")
+  own, children = _peak_rss()
+  if _WORKER_RSS:
+    own, children = max(r[0] for r in _WORKER_RSS), max(r[1] for r in _WORKER_RSS)
+    terminalreporter.write_line(f"peak RSS: largest of {len(_WORKER_RSS)} pytest workers"
+                                f" {own:.2f} GiB, largest subprocess {children:.2f} GiB")
+  else:
+    terminalreporter.write_line(f"peak RSS: pytest process {own:.2f} GiB,"
+                                f" largest subprocess {children:.2f} GiB")

@@ -23,6 +23,7 @@ REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PRESETS = ("sf_base", "sf_ccc")  # sf_ccc: creator, discriminator, cycle and counterfactual terms
 DEVICES = 4
 STEPS = 2  # the second step's losses are computed from the first step's parameters
+SHARES_THE_STEPS = pytest.mark.xdist_group("sharded-steps")  # one worker computes them once
 
 
 def _setup(ds):  # as test_train's fixtures build them
@@ -43,13 +44,16 @@ def _flat(prefix, tree):
   return {prefix + jax.tree_util.keystr(p): np.asarray(x) for p, x in leaves}
 
 
-def train_steps(preset, ds, world, unl, mesh) -> dict:
+def train_steps(preset, ds, world, unl, mesh, built=None) -> dict:
   """STEPS train steps over `mesh` from the preset's initial state: metrics of every step, and
-  the final parameters, optimizer state and baselines, as flat name -> array."""
-  cfg = config.make_config(preset, "smoke")
-  agents = train.make_agents(cfg, len(ds.vocab), ds.feature_dim)
+  the final parameters, optimizer state and baselines, as flat name -> array. `built`: the
+  preset's (cfg, agents, step) over `mesh`, where the caller has them."""
+  if built is None:
+    cfg = config.make_config(preset, "smoke")
+    agents = train.make_agents(cfg, len(ds.vocab), ds.feature_dim)
+    built = cfg, agents, train.make_train_step(cfg, agents, mesh=mesh)
+  cfg, agents, step = built
   state = train.init_state(cfg, agents, mesh=mesh)
-  step = train.make_train_step(cfg, agents, mesh=mesh)
   world = parallel.replicate(mesh, world)
   out = {}
   for i in range(STEPS):
@@ -103,16 +107,18 @@ def _wait(proc, timeout=900):
 
 
 @pytest.fixture(scope="module")
-def sharded_and_reference(tiny_world, tiny_world_dir, tmp_path_factory):
-  """The 4-device subprocess runs while this process computes the one-device reference."""
+def sharded_and_reference(tiny_world, tiny_world_dir, tmp_path_factory, smoke_step):
+  """The 4-device subprocess runs while this process computes the one-device reference (with the
+  session's steps: this process has one device)."""
   out_dir = tmp_path_factory.mktemp("sharded")
   proc = _run([sys.executable, __file__, "sharded", tiny_world_dir,
                str(tmp_path_factory.mktemp("cache")), str(out_dir)],
               env=dict(XLA_FLAGS=f"--xla_force_host_platform_device_count={DEVICES}"))
   try:
     world, unl = _setup(tiny_world)
-    one = parallel.make_mesh(jax.devices()[:1])
-    reference = {p: train_steps(p, tiny_world, world, unl, one) for p in PRESETS}
+    assert jax.device_count() == 1
+    one = parallel.make_mesh()
+    reference = {p: train_steps(p, tiny_world, world, unl, one, smoke_step(p)) for p in PRESETS}
     _wait(proc)
   finally:
     proc.kill()
@@ -122,6 +128,7 @@ def sharded_and_reference(tiny_world, tiny_world_dir, tmp_path_factory):
   return info, sharded, reference
 
 
+@SHARES_THE_STEPS
 def test_batches_split_in_order_over_the_devices(sharded_and_reference):
   info, _, _ = sharded_and_reference
   assert info["process_rows"] == [0, 8, 1]  # one process: all the rows
@@ -130,6 +137,7 @@ def test_batches_split_in_order_over_the_devices(sharded_and_reference):
   assert "should evenly divide the shape" in info["refused_by_step"]  # jit's own check
 
 
+@SHARES_THE_STEPS
 @pytest.mark.parametrize("preset", PRESETS)
 def test_sharded_step_equals_one_device_step(sharded_and_reference, preset):
   """Same state, batches and keys: the random draws do not depend on the partitioning (the RBG

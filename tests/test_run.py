@@ -20,10 +20,12 @@ from tools import convert_features as convert_cli
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STEPS = 8  # smoke: checkpoints every 3 steps and at the end, evaluations every 3
+# With parallel workers, the tests of the `uninterrupted` run go to one worker (one run, not two).
+SHARES_THE_RUN = pytest.mark.xdist_group("uninterrupted-run")
 
 
-def _cmd(workdir, world_dir, cache_dir, *extra):
-  return [sys.executable, "-m", "experiments.run", "--preset", "sf_ccc", "--scale", "smoke",
+def _cmd(workdir, world_dir, cache_dir, *extra, preset="sf_ccc"):
+  return [sys.executable, "-m", "experiments.run", "--preset", preset, "--scale", "smoke",
           "--steps", str(STEPS), "--workdir", str(workdir), "--data_dir", world_dir,
           "--cache_dir", str(cache_dir), "--no-progress", *extra]
 
@@ -61,6 +63,7 @@ def uninterrupted(tiny_world_dir, tmp_path_factory):
   return base / "a", base, dict(holder=holder, second=second, alive=alive_after_second)
 
 
+@SHARES_THE_RUN
 def test_a_second_run_on_a_live_directory_exits_2(uninterrupted):
   ref, _, start = uninterrupted
   second, holder = start["second"], start["holder"]
@@ -73,6 +76,7 @@ def test_a_second_run_on_a_live_directory_exits_2(uninterrupted):
   assert len({(r["step"], r["kind"]) for r in rows}) == len(rows)  # every row written once
 
 
+@SHARES_THE_RUN
 def test_resume_after_sigkill_is_bitwise_identical(uninterrupted, tiny_world_dir):
   ref, base, _ = uninterrupted
   workdir = base / "b"
@@ -109,6 +113,7 @@ def test_resume_after_sigkill_is_bitwise_identical(uninterrupted, tiny_world_dir
     np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
+@SHARES_THE_RUN
 def test_eval_rebuilds_agents_from_the_run_directory(uninterrupted, tmp_path, capsys):
   ref, base, _ = uninterrupted
   traj, caps, met = tmp_path / "traj.json", tmp_path / "caps.json", tmp_path / "m.json"
@@ -135,6 +140,7 @@ def test_eval_rebuilds_agents_from_the_run_directory(uninterrupted, tmp_path, ca
     assert m2[k] == pytest.approx(m[k], rel=1e-5)
 
 
+@SHARES_THE_RUN
 def test_creator_probe_splits_the_push_on_lambda_by_term(uninterrupted, tmp_path, capsys):
   from experiments import creator_probe
   ref, base, _ = uninterrupted
@@ -155,6 +161,7 @@ def test_creator_probe_splits_the_push_on_lambda_by_term(uninterrupted, tmp_path
   assert "not a run directory" in capsys.readouterr().err
 
 
+@SHARES_THE_RUN
 def test_run_directory_of_another_preset_is_refused(uninterrupted, tiny_world_dir, capsys):
   ref, base, _ = uninterrupted
   before = (ref / "metrics.jsonl").read_text()
@@ -166,6 +173,7 @@ def test_run_directory_of_another_preset_is_refused(uninterrupted, tiny_world_di
   assert (ref / "metrics.jsonl").read_text() == before
 
 
+@SHARES_THE_RUN
 def test_features_of_another_dimension_are_refused(uninterrupted, tmp_path, capsys):
   ref, base, _ = uninterrupted
   rc = eval_cli.main(["--run", str(ref), "--features", "none", "--cache_dir",
@@ -265,14 +273,14 @@ def test_non_finite_loss_stops_with_the_last_checkpoint_intact(tiny_world_dir, t
   # A learning rate of 1e30: the first update leaves huge but finite parameters (checkpointed),
   # the next forward pass overflows.
   out = _run(_cmd(tmp_path / "w", tiny_world_dir, tmp_path / "cache", "--set", "lr=1e30",
-                  "--ckpt_every", "1"))
+                  "--ckpt_every", "1", preset="sf_base"))  # one phase: one program to compile
   assert out.returncode == 3, out.stderr[-2000:]
   assert "non-finite loss at step" in out.stderr and "is intact" in out.stderr
   import jax
   from cccjax import checkpoint, config, train
   from cccjax.data import dataset
   ds = dataset.load_dataset(tiny_world_dir, splits=["train"])
-  cfg = config.make_config("sf_ccc", "smoke", steps=STEPS, lr=1e30)
+  cfg = config.make_config("sf_base", "smoke", steps=STEPS, lr=1e30)
   like = train.init_state(cfg, train.make_agents(cfg, len(ds.vocab), ds.feature_dim))
   saved = checkpoint.Checkpoints(str(tmp_path / "w" / "ckpt"))
   assert saved.steps(), "no checkpoint was written before the failure"

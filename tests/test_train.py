@@ -7,24 +7,30 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cccjax import config, losses, rollout, sim, train
+from cccjax import config, losses, parallel, rollout, sim, train
 from cccjax.constants import EOS, PAD
 from cccjax.data import r2r
 
 
 @pytest.fixture(scope="module")
 def setup(tiny_world):
+  """The tiny world placed as a run places it (replicated over a one-device mesh), so that the
+  session's train steps (`smoke_step`) see the same input types in every file."""
   ds = tiny_world
-  world = sim.make_world(ds.graphs(), ds.features)
+  world = parallel.replicate(parallel.make_mesh(), sim.make_world(ds.graphs(), ds.features))
   unl = r2r.sample_paths(ds.arrays, ds.index, ds.split_scans("train"), 32, seed=0)
   return ds, world, unl
+
+
+def _placed(batch):
+  return parallel.shard_batch(parallel.make_mesh(), batch)
 
 
 def _batches(ds, unl, cfg, step):
   tr = ds.splits["train"]
   rng = np.random.default_rng(step)
-  return (tr.take(rng.choice(len(tr), cfg.batch_size, replace=False)),
-          unl.take(rng.choice(len(unl), cfg.s.unlabeled_batch, replace=False)))
+  return (_placed(tr.take(rng.choice(len(tr), cfg.batch_size, replace=False))),
+          _placed(unl.take(rng.choice(len(unl), cfg.s.unlabeled_batch, replace=False))))
 
 
 def _finite(tree):
@@ -198,23 +204,17 @@ def test_a2c_returns_by_hand():
 
 # --- the train step -----------------------------------------------------------------------------
 
-@pytest.fixture(scope="module")
-def ccc_step(setup):
+def test_train_step_traces_once_and_updates_everything(setup, smoke_step):
   ds, world, unl = setup
-  cfg = config.make_config("sf_ccc", "smoke")
-  agents = train.make_agents(cfg, len(ds.vocab), ds.feature_dim)
-  return cfg, agents, train.make_train_step(cfg, agents)
-
-
-def test_train_step_traces_once_and_updates_everything(setup, ccc_step):
-  ds, world, unl = setup
-  cfg, agents, step = ccc_step
+  cfg, agents, step = smoke_step("sf_ccc")
   state = train.init_state(cfg, agents)
   before = jax.tree.map(np.asarray, state.params)
   for i in range(3):
     lab, u = _batches(ds, unl, cfg, i)
     state, m = step(world, state, lab, u)
-  assert step._cache_size() == 1
+    if i == 0:
+      entries = step._cache_size()  # other files may have called it with other input types
+  assert step._cache_size() == entries  # new batches, no new trace
   m = jax.device_get(m)
   assert _finite(m) and int(state.step) == 3
   for a in train.AGENTS:
@@ -254,32 +254,22 @@ def test_gradient_routing_counterfactual_task_losses_reach_creator(setup):
   assert _grads(cfg, ds, world, unl)["creator"] == 0.0
 
 
-def test_bt_speaker_is_frozen(setup):
-  ds, world, unl = setup
-  cfg = config.make_config("sf_bt", "smoke")
-  g = _grads(cfg, ds, world, unl)
-  assert g["speaker"] == 0.0 and g["follower"] > 0
-  assert g["creator"] == 0.0 and g["discriminator"] == 0.0
-
-
 # --- learning -----------------------------------------------------------------------------------
 
-def test_follower_and_speaker_learn_a_handful_of_episodes(setup):
+def test_follower_and_speaker_learn_a_handful_of_episodes(setup, smoke_step):
   ds, world, unl = setup
-  cfg = config.make_config("sf_base", "smoke", lr=3e-3)
-  agents = train.make_agents(cfg, len(ds.vocab), ds.feature_dim)
+  cfg, agents, step = smoke_step("sf_base")
   state = train.init_state(cfg, agents)
-  step = train.make_train_step(cfg, agents)
   tr = ds.splits["train"]
-  lab = tr.take(np.arange(8))
-  u = unl.take(np.arange(cfg.s.unlabeled_batch))
+  lab = _placed(tr.take(np.arange(8)))
+  u = _placed(unl.take(np.arange(cfg.s.unlabeled_batch)))
   from cccjax import evaluate
   run = evaluate.make_follower_eval(agents.follower, 8)
   sub = r2r.Episodes(**{f.name: (getattr(tr, f.name)[:8] if f.name not in ("has_goal",
                                                                           "num_truncated")
                                  else getattr(tr, f.name)) for f in dataclasses.fields(tr)})
   first = None
-  for i in range(300):
+  for i in range(600):
     state, m = step(world, state, lab, u)
     if i == 0:
       first = float(m["nll"])
@@ -295,18 +285,19 @@ def test_follower_and_speaker_learn_a_handful_of_episodes(setup):
 # --- every preset ---------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("preset", sorted(config.PRESETS))
-def test_one_train_step_of_every_preset(setup, preset, request):
+def test_one_train_step_of_every_preset(setup, preset, request, smoke_step):
   if preset not in config.TABLE1 and not request.config.getoption("--all-presets"):
     pytest.skip("ablation presets compile for about a minute each: run with --all-presets")
   ds, world, unl = setup
-  cfg = config.make_config(preset, "smoke")
-  agents = train.make_agents(cfg, len(ds.vocab), ds.feature_dim)
+  cfg, agents, step = smoke_step(preset)
   state = train.init_state(cfg, agents)
   lab, u = _batches(ds, unl, cfg, 0)
-  state, m = train.make_train_step(cfg, agents)(world, state, lab, u)
+  state, m = step(world, state, lab, u)
   m = jax.device_get(m)
   assert _finite(m) and _finite(state.params)
+  # Gradient routing: which agents each method trains (BT's speaker is frozen).
   uses_creator = cfg.method.counterfactual
+  assert m["gnorm_follower"] > 0
   assert (m["gnorm_creator"] > 0) == uses_creator
   assert (m["gnorm_discriminator"] > 0) == (uses_creator and cfg.method.creator_adv)
   assert (m["gnorm_speaker"] > 0) == (not cfg.method.bt)
