@@ -200,7 +200,7 @@ def test_missing_tsv_and_bad_dim_exit_2(tmp_path, capsys, small):
   rc, _, err = convert(capsys, "--tsv", str(tmp_path / "missing.tsv"), "--out", out)
   assert rc == 2 and "missing.tsv: TSV file not found" in err
   rc, _, err = convert(capsys, "--tsv", tsv, "--out", out, "--dim", "0")
-  assert rc == 2 and "--dim 0" in err
+  assert rc == 2 and "argument --dim: expected an integer >= 1, got 0" in err
   assert not os.path.exists(out)
 
 
@@ -307,6 +307,7 @@ def test_real_graph_of_one_scan(tmp_path, capsys, r2r_dir):
   assert rc == 2 and f"{scan}/{excluded} (not an included viewpoint" in err
 
 
+@pytest.mark.slow
 def test_converted_store_of_every_real_scan_trains_a_run(tmp_path, capsys, r2r_dir):
   # The paper setting in small: a TSV for every included viewpoint of the 90 real scans (dim 8
   # instead of 2048), converted, then a smoke-scale run that reads it with --features.

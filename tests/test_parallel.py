@@ -19,6 +19,8 @@ import pytest
 from cccjax import config, parallel, sim, train
 from cccjax.data import dataset, r2r
 
+pytestmark = pytest.mark.slow  # train steps compile here: deselect with -m 'not slow'
+
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 PRESETS = ("sf_base", "sf_ccc")  # sf_ccc: creator, discriminator, cycle and counterfactual terms
 DEVICES = 4

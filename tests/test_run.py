@@ -20,8 +20,11 @@ from tools import convert_features as convert_cli
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 STEPS = 8  # smoke: checkpoints every 3 steps and at the end, evaluations every 3
-# With parallel workers, the tests of the `uninterrupted` run go to one worker (one run, not two).
-SHARES_THE_RUN = pytest.mark.xdist_group("uninterrupted-run")
+
+
+def shares_the_run(test):
+  """Slow, and with parallel workers on the worker of the `uninterrupted` run (one run, not two)."""
+  return pytest.mark.slow(pytest.mark.xdist_group("uninterrupted-run")(test))
 
 
 def _cmd(workdir, world_dir, cache_dir, *extra, preset="sf_ccc"):
@@ -63,7 +66,7 @@ def uninterrupted(tiny_world_dir, tmp_path_factory):
   return base / "a", base, dict(holder=holder, second=second, alive=alive_after_second)
 
 
-@SHARES_THE_RUN
+@shares_the_run
 def test_a_second_run_on_a_live_directory_exits_2(uninterrupted):
   ref, _, start = uninterrupted
   second, holder = start["second"], start["holder"]
@@ -76,7 +79,7 @@ def test_a_second_run_on_a_live_directory_exits_2(uninterrupted):
   assert len({(r["step"], r["kind"]) for r in rows}) == len(rows)  # every row written once
 
 
-@SHARES_THE_RUN
+@shares_the_run
 def test_resume_after_sigkill_is_bitwise_identical(uninterrupted, tiny_world_dir):
   ref, base, _ = uninterrupted
   workdir = base / "b"
@@ -113,7 +116,7 @@ def test_resume_after_sigkill_is_bitwise_identical(uninterrupted, tiny_world_dir
     np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
-@SHARES_THE_RUN
+@shares_the_run
 def test_eval_rebuilds_agents_from_the_run_directory(uninterrupted, tmp_path, capsys):
   ref, base, _ = uninterrupted
   traj, caps, met = tmp_path / "traj.json", tmp_path / "caps.json", tmp_path / "m.json"
@@ -140,7 +143,7 @@ def test_eval_rebuilds_agents_from_the_run_directory(uninterrupted, tmp_path, ca
     assert m2[k] == pytest.approx(m[k], rel=1e-5)
 
 
-@SHARES_THE_RUN
+@shares_the_run
 def test_creator_probe_splits_the_push_on_lambda_by_term(uninterrupted, tmp_path, capsys):
   from experiments import creator_probe
   ref, base, _ = uninterrupted
@@ -161,7 +164,7 @@ def test_creator_probe_splits_the_push_on_lambda_by_term(uninterrupted, tmp_path
   assert "not a run directory" in capsys.readouterr().err
 
 
-@SHARES_THE_RUN
+@shares_the_run
 def test_run_directory_of_another_preset_is_refused(uninterrupted, tiny_world_dir, capsys):
   ref, base, _ = uninterrupted
   before = (ref / "metrics.jsonl").read_text()
@@ -173,7 +176,7 @@ def test_run_directory_of_another_preset_is_refused(uninterrupted, tiny_world_di
   assert (ref / "metrics.jsonl").read_text() == before
 
 
-@SHARES_THE_RUN
+@shares_the_run
 def test_features_of_another_dimension_are_refused(uninterrupted, tmp_path, capsys):
   ref, base, _ = uninterrupted
   rc = eval_cli.main(["--run", str(ref), "--features", "none", "--cache_dir",
@@ -181,6 +184,7 @@ def test_features_of_another_dimension_are_refused(uninterrupted, tmp_path, caps
   assert rc == 2 and "features of dimension 0" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_real_r2r_without_features_trains_checkpoints_and_evaluates(r2r_dir, tmp_path):
   # Angle features only: the creator's visual weights have zero size, which orbax cannot store.
   run = tmp_path / "r2r"
@@ -269,6 +273,7 @@ def test_every_bad_value_exits_2_before_anything_is_written(tiny_world_dir, tmp_
   print(f"{len(cases) + 5} bad command lines tried")
 
 
+@pytest.mark.slow
 def test_non_finite_loss_stops_with_the_last_checkpoint_intact(tiny_world_dir, tmp_path):
   # A learning rate of 1e30: the first update leaves huge but finite parameters (checkpointed),
   # the next forward pass overflows.

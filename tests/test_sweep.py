@@ -2,7 +2,11 @@
 
 import csv
 
+import pytest
+
 from experiments import sweep
+
+pytestmark = pytest.mark.slow  # train steps compile here: deselect with -m 'not slow'
 
 
 def test_sweep_over_seeds_with_repeat_check(tiny_world_dir, tmp_path, capsys):

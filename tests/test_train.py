@@ -11,6 +11,8 @@ from cccjax import config, losses, parallel, rollout, sim, train
 from cccjax.constants import EOS, PAD
 from cccjax.data import r2r
 
+pytestmark = pytest.mark.slow  # train steps compile here: deselect with -m 'not slow'
+
 
 @pytest.fixture(scope="module")
 def setup(tiny_world):
