@@ -131,7 +131,6 @@ class Scale:
   unlabeled_batch: int
   horizon: int  # follower sampling / greedy step limit
   low_teacher_horizon: int  # the low-level teacher needs turns: a longer limit
-  max_decode: int  # speaker decoding length (tokens, BOS included)
   route_len: int  # longest follower route the speaker reads in Δ^X
   steps: int
   pretrain_steps: int  # base (IL + NLL) steps before the cycle/creator terms start
@@ -142,13 +141,13 @@ class Scale:
 
 SCALE_SETTINGS: dict[str, Scale] = {
     "smoke": Scale(world="tiny", batch=4, unlabeled_batch=4, horizon=6, low_teacher_horizon=24,
-                   max_decode=16, route_len=7, steps=6, pretrain_steps=2, eval_every=3,
+                   route_len=7, steps=6, pretrain_steps=2, eval_every=3,
                    eval_batch=16, lr=1e-3),
     "cpu": Scale(world="small", batch=32, unlabeled_batch=16, horizon=10, low_teacher_horizon=32,
-                 max_decode=32, route_len=8, steps=1200, pretrain_steps=400, eval_every=200,
+                 route_len=8, steps=1200, pretrain_steps=400, eval_every=200,
                  eval_batch=128, lr=1e-3),
     "paper": Scale(world="large", batch=64, unlabeled_batch=64, horizon=35, low_teacher_horizon=60,
-                   max_decode=80, route_len=20, steps=80000, pretrain_steps=20000,
+                   route_len=20, steps=80000, pretrain_steps=20000,
                    eval_every=1000, eval_batch=256, lr=1e-4),
 }
 

@@ -61,31 +61,42 @@ class CycleTerm(NamedTuple):
 
 
 def cycle_term(score_logp, score_mask, sample_logp, sample_mask, baseline,
-               sample_scale=1.0) -> CycleTerm:
+               sample_scale=1.0, score_scale=None) -> CycleTerm:
   """One episode's cycle-consistency term (supp. §1). For Δ^A_E: the speaker drew X̂ for A
   (sample), the follower scores log P(A|X̂) (score); for Δ^X_E the roles swap.
-  Scorer gradient: -∂ log P(orig | sample). Sampler gradient: -(log P(orig|sample) - b) ∂ log P(sample)
-  with log P(sample) the sequence's summed log-probability, as in supp. Eq. 11-12, divided by
-  `sample_scale` (a constant) only to keep the loss on the scale of the per-word losses.
+  Scorer gradient: -∂ log P(orig | sample) / `score_scale` (None: the original's own length,
+  per word). Sampler gradient: -(log P(orig|sample) - b) ∂ log P(sample) with log P(sample) the
+  sequence's summed log-probability, as in supp. Eq. 11-12, divided by `sample_scale`. Both
+  scales are constants that put a term on the scale of its agent's supervised loss.
   """
   score = mean_logp(score_logp, score_mask)
   reward = jax.lax.stop_gradient(score) - baseline
+  scorer = (score if score_scale is None
+            else jnp.sum(score_logp * score_mask, axis=-1) / score_scale)
   # Not the per-sample mean: dividing by the sample's own length favours short samples (a
   # one-token EOS instruction gets the whole push), and the speaker collapsed to empty ones.
   logp_of_sample = jnp.sum(sample_logp * sample_mask, axis=-1) / sample_scale
-  return CycleTerm(scorer=-score, sampler=-reward * logp_of_sample,
+  return CycleTerm(scorer=-scorer, sampler=-reward * logp_of_sample,
                    score=jax.lax.stop_gradient(score))
 
 
-_vmapped_cycle_term = jax.vmap(cycle_term, in_axes=(0, 0, 0, 0, None, None))
+_vmapped_cycle_term = jax.vmap(cycle_term, in_axes=(0, 0, 0, 0, None, None, None))
 
 
-def batched_cycle_term(score_logp, score_mask, sample_logp, sample_mask, baseline) -> CycleTerm:
-  """`cycle_term` vmapped over the batch (callers vmap again over environments). The sampler's
-  scale is the batch's mean sample length: one constant for every episode of the batch."""
-  scale = jnp.maximum(jnp.mean(jnp.sum(sample_mask, axis=-1, dtype=jnp.float32)), 1.0)
-  return _vmapped_cycle_term(score_logp, score_mask, sample_logp, sample_mask, baseline,
-                             jax.lax.stop_gradient(scale))
+def batched_cycle_term(score_logp, score_mask, sample_logp, sample_mask, baseline,
+                       follower_scores: bool) -> CycleTerm:
+  """`cycle_term` vmapped over the batch (callers vmap again over environments), each agent's
+  gradient on the scale of its supervised loss. The follower's (the scorer of Δ^A, the sampler
+  of Δ^X) sums over steps, as L_IL does and as Eq. 8 writes -∂ log P(A|X̂); the speaker's is
+  per word, as its NLL: per word of the original as scorer, and as sampler over the batch's
+  mean sample length (one constant for every episode of the batch)."""
+  if follower_scores:  # Δ^A: the follower scores A, the speaker sampled X̂
+    scale = jnp.maximum(jnp.mean(jnp.sum(sample_mask, axis=-1, dtype=jnp.float32)), 1.0)
+    return _vmapped_cycle_term(score_logp, score_mask, sample_logp, sample_mask, baseline,
+                               jax.lax.stop_gradient(scale), 1.0)
+  # Δ^X: the speaker scores X, the follower sampled Â.
+  return _vmapped_cycle_term(score_logp, score_mask, sample_logp, sample_mask, baseline, 1.0,
+                             None)
 
 
 def update_baseline(baseline, count, scores, momentum: float = 0.9):

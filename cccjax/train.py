@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ctypes
 import dataclasses
+import functools
 from typing import Any, Callable
 
 import jax
@@ -98,6 +99,13 @@ def _by_env(x, E: int):
   return x.reshape((E, x.shape[0] // E) + x.shape[1:])
 
 
+def decode_limit(tokens) -> int:
+  """The speaker's decoding limit (tokens, BOS and EOS included): the width of the data's
+  instruction arrays, which the loader sets to the longest instruction it keeps (MAX_INSTR_LEN,
+  R2R's cut), so that a sampled or greedy instruction can be as long as any training one."""
+  return tokens.shape[-1]
+
+
 def _cat(trees):
   return trees[0] if len(trees) == 1 else jax.tree.map(lambda *xs: jnp.concatenate(xs), *trees)
 
@@ -159,13 +167,13 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
       if not method.bt:
         out["nll"] = jax.vmap(losses.speaker_nll)(by_env(lp[:N]), by_env(lm[:N]))
       if method.cycle_x:
-        t = jax.vmap(losses.batched_cycle_term)(by_env(lp[N:]), by_env(lm[N:]),
-                                                by_env(ro_s.logp.T), by_env(ro_s.mask.T), bl_s)
+        t = jax.vmap(functools.partial(losses.batched_cycle_term, follower_scores=False))(
+            by_env(lp[N:]), by_env(lm[N:]), by_env(ro_s.logp.T), by_env(ro_s.mask.T), bl_s)
         out.update(cyc_x_speaker=t.scorer.mean(-1), cyc_x_follower=t.sampler.mean(-1),
                    score_x=t.score)
     texts = [(X, Xm)]
     if method.cycle_a:
-      dec = spk.sample(params["speaker"], mem, mem_mask, k(6), s.max_decode, train=True)
+      dec = spk.sample(params["speaker"], mem, mem_mask, k(6), decode_limit(X), train=True)
       texts.append((jax.lax.stop_gradient(dec.tokens), dec.tok_mask))
     L = max(x.shape[1] for x, _ in texts)
     toks = _cat([_pad_tokens(x, L) for x, _ in texts])
@@ -176,8 +184,8 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
     out["il"] = jax.vmap(losses.il_loss)(rollout.split_envs(rollout.batch_slice(ro_t, 0, N), E))
     if method.cycle_a:
       ro_a = rollout.batch_slice(ro_t, N, 2 * N)
-      t = jax.vmap(losses.batched_cycle_term)(by_env(ro_a.logp.T), by_env(ro_a.mask.T),
-                                              by_env(dec.logp), by_env(dec.mask), bl_f)
+      t = jax.vmap(functools.partial(losses.batched_cycle_term, follower_scores=True))(
+          by_env(ro_a.logp.T), by_env(ro_a.mask.T), by_env(dec.logp), by_env(dec.mask), bl_f)
       out.update(cyc_a_follower=t.scorer.mean(-1), cyc_a_speaker=t.sampler.mean(-1),
                  score_a=t.score)
     return out
@@ -242,7 +250,7 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
         emask = _env_mask(k(20), Bu, F, cfg.env_dropout)
         sp = jax.lax.stop_gradient(params["speaker"])
         mu, mmu = spk.encode(sp, Xu_route.pano, Xu_route.act, Xu_route.mask, None, False, emask)
-        dec = spk.greedy(sp, mu, mmu, s.max_decode)
+        dec = spk.greedy(sp, mu, mmu, decode_limit(unl["tokens"]))
         xa = jax.lax.stop_gradient(dec.tokens)
         th = teacher_horizon or P
         ro = rollout.follow(fol, params["follower"], world, unl, xa, dec.tok_mask, k(21),
@@ -257,11 +265,12 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
       if method.cycle_u:
         mu, mmu = spk.encode(params["speaker"], Xu_route.pano, Xu_route.act, Xu_route.mask,
                              k(23), True)
-        dec = spk.sample(params["speaker"], mu, mmu, k(24), s.max_decode, train=True)
+        dec = spk.sample(params["speaker"], mu, mmu, k(24), decode_limit(unl["tokens"]),
+                         train=True)
         ro = rollout.follow(fol, params["follower"], world, unl, jax.lax.stop_gradient(dec.tokens),
                             dec.tok_mask, k(25), "teacher", teacher_horizon or P)
         t = losses.batched_cycle_term(ro.logp.T, ro.mask.T, dec.logp, dec.mask,
-                                      baselines["u"])
+                                      baselines["u"], True)
         aux.update(cyc_u_follower=t.scorer.mean(), cyc_u_speaker=t.sampler.mean(),
                    score_u=t.score)
         total += w * (aux["cyc_u_follower"] + aux["cyc_u_speaker"])

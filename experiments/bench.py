@@ -735,8 +735,8 @@ def profile_pieces(s: dict, repeats: int) -> list[dict]:
         params["speaker"])
 
     def decode(p, k):
-      return jnp.sum(spk.sample(p, mem, mm, k, sc.max_decode, train=True).logp)
-    add(f"[E] speaker sampled decoding (B={B}, {sc.max_decode - 1} steps)",
+      return jnp.sum(spk.sample(p, mem, mm, k, train.decode_limit(X), train=True).logp)
+    add(f"[E] speaker sampled decoding (B={B}, {train.decode_limit(X) - 1} steps)",
         lambda p: jax.vmap(decode, in_axes=(None, 0))(p, keys).sum(), (params["speaker"],))
   nt = 2 if method.cycle_a else 1
   toks = train._cat([X] * nt)
@@ -754,14 +754,15 @@ def profile_pieces(s: dict, repeats: int) -> list[dict]:
     add(f"unlabeled route (B={Bu})", lambda w: _scalar(rollout.route_of_batch(w, unl)), (world,),
         ())
     ur = jax.jit(rollout.route_of_batch)(world, unl)
+    lu = train.decode_limit(unl["tokens"])
 
     def u_speaker(p):
       mu, mmu = spk.encode(p, ur.pano, ur.act, ur.mask, key, True)
-      return jnp.sum(spk.sample(p, mu, mmu, key, sc.max_decode, train=True).logp)
-    add(f"unlabeled speaker encode + sampled decoding (B={Bu}, {sc.max_decode - 1} steps)",
+      return jnp.sum(spk.sample(p, mu, mmu, key, lu, train=True).logp)
+    add(f"unlabeled speaker encode + sampled decoding (B={Bu}, {lu - 1} steps)",
         u_speaker, (params["speaker"],))
     dec = jax.jit(lambda p: spk.sample(p, *spk.encode(p, ur.pano, ur.act, ur.mask, key, True),
-                                       key, sc.max_decode, train=True))(params["speaker"])
+                                       key, lu, train=True))(params["speaker"])
     add(f"unlabeled follower teacher-forced rollout (B={Bu}, {th or P} steps, "
         f"L={dec.tokens.shape[1]})",
         lambda p: losses.il_loss(rollout.follow(fol, p, world, unl, dec.tokens, dec.tok_mask, key,

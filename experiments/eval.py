@@ -120,7 +120,7 @@ def evaluate_run(args) -> dict:
     metrics.write_trajectories(args.out, eps.instr_ids, trajs)
   texts = evaluate.split_texts(os.path.join(root, "annotations", f"R2R_{args.split}.json"))
   scores, hyps = evaluate.evaluate_speaker(
-      evaluate.make_speaker_eval(agents.speaker, s.max_decode), state.params["speaker"], world,
+      evaluate.make_speaker_eval(agents.speaker, train.decode_limit(eps.tokens)), state.params["speaker"], world,
       eps, ds.vocab, s.eval_batch, texts)
   if args.captions_out:
     with open(args.captions_out, "w") as f:

@@ -136,7 +136,13 @@ def test_test_split_has_no_goals(r2r_episodes):
 
 
 def test_train_truncation_is_counted(r2r_episodes):
-  assert 60 <= r2r_episodes("train").num_truncated <= 100  # REFERENCE C4: about 80
+  e = r2r_episodes("train")
+  assert 60 <= e.num_truncated <= 100  # REFERENCE C4: about 80
+  # The speaker's decoding limit holds every instruction as loaded (the cut ones fill it).
+  from cccjax import train
+  lengths = (e.tokens != PAD).sum(1)
+  assert train.decode_limit(e.tokens) == lengths.max() == 80
+  assert (lengths == 80).sum() >= e.num_truncated
 
 
 def test_eight_val_unseen_paths_are_not_shortest(r2r_graphs, r2r_episodes):

@@ -111,6 +111,27 @@ def test_decode_early_exit_changes_nothing(setup):
   _bitwise(g_skip, g_full)
 
 
+def test_a_sampled_instruction_can_be_as_long_as_the_longest_training_one(setup):
+  """The decoding limit is the instruction arrays' width: every training instruction of the
+  world fits (R2R's: test_data), and a speaker that never emits EOS fills it."""
+  ds, _, _ = setup
+  tokens = ds.splits["train"].tokens
+  limit = train.decode_limit(tokens)
+  assert limit >= int((tokens != PAD).sum(1).max())
+  cfg = config.make_config("sf_ccc", "smoke")
+  spk = train.make_agents(cfg, len(ds.vocab), ds.feature_dim).speaker
+  params = spk.init(jax.random.key(0))
+  bias = params["params"]["proj"]["bias"]
+  params["params"]["proj"]["bias"] = bias.at[EOS].add(-1e4)  # EOS never sampled
+  D = ds.feature_dim + 128
+  pano = jax.random.normal(jax.random.key(1), (2, 4, 36, D))
+  act = jax.random.normal(jax.random.key(2), (2, 4, D))
+  mask = jnp.ones((2, 4), bool)
+  dec = jax.jit(lambda p: spk.sample(p, *spk.encode(p, pano, act, mask, jax.random.key(3), True),
+                                     jax.random.key(4), limit, train=True))(params)
+  np.testing.assert_array_equal(np.asarray(dec.tok_mask.sum(1)), [limit, limit])
+
+
 def test_teacher_rollout_follows_the_path(setup):
   ds, world, _ = setup
   cfg = config.make_config("sf_base", "smoke")
@@ -124,6 +145,27 @@ def test_teacher_rollout_follows_the_path(setup):
     L = b["path_len"][i]
     np.testing.assert_array_equal(nodes[i, :L], b["path"][i, :L])
     assert np.asarray(ro.mask.T)[i].sum() == L  # L - 1 moves and the STOP
+
+
+def test_follower_cycle_gradients_are_on_the_scale_of_il(setup):
+  """Δ^A's scorer loss -log P(A|X̂) with X̂ = X has the IL gradient (Eq. 8: summed over steps, as
+  L_IL), and so has Δ^X's sampler loss on the teacher's route at reward 1: a per-step mean would
+  make both about T times weaker than IL."""
+  fol, params, world, b = _follower_on_4_episodes(setup, "sf")
+  X = b["tokens"]
+  spk_logp, spk_mask = jnp.zeros(X.shape), X != PAD  # the speaker's log P(X | ·) = 0 per word
+
+  def terms(params):
+    ro = rollout.follow(fol, params, world, b, X, X != PAD, jax.random.key(2), "teacher", 7)
+    a = losses.batched_cycle_term(ro.logp.T, ro.mask.T, spk_logp, spk_mask, 0.0, True)
+    x = losses.batched_cycle_term(spk_logp, spk_mask, ro.logp.T, ro.mask.T, -1.0, False)
+    return losses.il_loss(ro), a.scorer.mean(), x.sampler.mean()
+
+  il, scorer, sampler = jax.jit(jax.jacrev(terms))(params)
+  assert max(float(np.abs(np.asarray(g)).max()) for g in jax.tree.leaves(il)) > 0
+  for g in (scorer, sampler):
+    for x, y in zip(jax.tree.leaves(g), jax.tree.leaves(il), strict=True):
+      np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-7)
 
 
 def test_compact_path_drops_turns():
@@ -163,7 +205,7 @@ def test_cycle_estimators_match_exact_gradient():
     score = jax.nn.log_softmax(ph)[xs][:, None]  # one "token" each
     sample = jax.nn.log_softmax(th)[xs][:, None]
     ones = jnp.ones((n, 1), bool)
-    t = losses.batched_cycle_term(score, ones, sample, ones, b)
+    t = losses.batched_cycle_term(score, ones, sample, ones, b, True)
     return jnp.mean(t.scorer + t.sampler)
 
   g_mc = jax.grad(mc, argnums=(0, 1))(theta, phi)
@@ -183,7 +225,7 @@ def test_cycle_sampler_gradient_does_not_favour_short_samples():
   mask = jnp.arange(T)[None] < lengths[:, None]
   score = jnp.full((3, T), -1.0)
   b = -1.5  # reward +0.5 for every sample
-  grad = jax.grad(lambda lp: losses.batched_cycle_term(score, mask, lp, mask, b).sampler.sum())(
+  grad = jax.grad(lambda lp: losses.batched_cycle_term(score, mask, lp, mask, b, True).sampler.sum())(
       jnp.zeros((3, T)))
   scale = float(lengths.mean())
   np.testing.assert_allclose(grad, np.where(mask, -0.5 / scale, 0.0), rtol=1e-6)
@@ -227,33 +269,85 @@ def test_train_step_traces_once_and_updates_everything(setup, smoke_step):
   assert float(state.baselines["nf"][0]) == 3 and float(state.baselines["ns"][1]) == 3
 
 
-def _grads(cfg, ds, world, unl):
+def _terms(cfg) -> dict:
+  """sf_ccc's loss terms (as `aux` names them) and each one's weight in the total (make_loss)."""
+  w, cf = cfg.w_cycle, cfg.w_cf_task
+  cycles = ("cyc_x_speaker", "cyc_x_follower", "cyc_a_follower", "cyc_a_speaker")
+  return dict(il=cfg.il_weight, nll=1.0, cf_il=cf * cfg.il_weight, cf_nll=cf,
+              **{n: w for n in cycles}, **{f"cf_{n}": cf * w for n in cycles},
+              cyc_u_follower=w, cyc_u_speaker=w,
+              creator_l2=cfg.w_l2, creator_adv=cfg.w_adv, disc=cfg.w_disc)
+
+
+@pytest.fixture(scope="module")
+def term_grads(setup):
+  """weights -> (agent -> max |gradient|, the weighted sum, the loss): sf_ccc's loss at the smoke
+  scale, the terms' weights an input of one compiled program, so that each term's gradient
+  alone is one call (a config per routing question would compile one program each)."""
+  ds, world, unl = setup
+  cfg = config.make_config("sf_ccc", "smoke")
   agents = train.make_agents(cfg, len(ds.vocab), ds.feature_dim)
   state = train.init_state(cfg, agents)
   lab, u = _batches(ds, unl, cfg, 0)
   loss = train.make_loss(cfg, agents, cfg.method)
-  g = jax.jit(jax.grad(lambda p: loss(p, world, state.baselines, lab, u, jax.random.key(1))[0]))(
-      state.params)
-  return {a: float(max(np.abs(np.asarray(x)).max() for x in jax.tree.leaves(g[a])))
-          for a in train.AGENTS}
+
+  def weighted(params, weights):
+    _, aux = loss(params, world, state.baselines, lab, u, jax.random.key(1))
+    return sum(weights[n] * aux[n] for n in weights), aux["loss"]
+
+  @jax.jit
+  def grads(weights):
+    (total, full), g = jax.value_and_grad(weighted, has_aux=True)(state.params, weights)
+    peak = {a: jnp.max(jnp.stack([jnp.abs(x).max() for x in jax.tree.leaves(g[a]) if x.size]))
+            for a in train.AGENTS}
+    return peak, total, full
+
+  names, seen = sorted(_terms(cfg)), {}
+
+  def call(weights: dict):
+    key = tuple(float(weights.get(n, 0.0)) for n in names)
+    if key not in seen:  # the tests below ask for some sums twice
+      out = grads(dict(zip(names, map(jnp.float32, key))))
+      seen[key] = jax.tree.map(float, jax.device_get(out))
+    return seen[key]
+  return cfg, call
 
 
-def test_gradient_routing_creator_and_discriminator(setup):
-  ds, world, unl = setup
-  # No discriminator loss: d gets nothing (the creator's L_adv does not train d), the creator
-  # still learns from its losses and from the task and cycle terms on the counterfactual scenes.
-  g = _grads(config.make_config("sf_ccc", "smoke", w_disc=0.0), ds, world, unl)
-  assert g["discriminator"] == 0.0
-  assert g["creator"] > 0 and g["follower"] > 0 and g["speaker"] > 0
+def _trains(term_grads, *terms) -> set:
+  """The agents that the sum of `terms` gives a gradient."""
+  g, _, _ = term_grads[1](dict.fromkeys(terms, 1.0))
+  return {a for a, v in g.items() if v > 0}
 
 
-def test_gradient_routing_counterfactual_task_losses_reach_creator(setup):
-  ds, world, unl = setup
-  cfg = config.make_config("sf_cf_ref", "smoke", w_l2=0.0, w_adv=0.0, w_disc=0.0)
-  g = _grads(cfg, ds, world, unl)
-  assert g["creator"] > 0  # only through the follower IL and speaker NLL on Ē
-  cfg = dataclasses.replace(cfg, w_cf_task=0.0)
-  assert _grads(cfg, ds, world, unl)["creator"] == 0.0
+def test_the_loss_is_the_weighted_sum_of_its_terms(term_grads):
+  cfg, call = term_grads  # the routing tests below read the terms from this list
+  _, total, full = call(_terms(cfg))
+  assert total == pytest.approx(full, rel=1e-5)
+
+
+def test_gradient_routing_creator_and_discriminator(term_grads):
+  cfg, _ = term_grads
+  # Only the discriminator loss trains d (the creator's L_adv reads a frozen copy), and it trains
+  # nothing else (it reads the counterfactual scene through a stop_gradient).
+  assert _trains(term_grads, "disc") == {"discriminator"}
+  others = [n for n in _terms(cfg) if n != "disc"]
+  for n in others:
+    assert "discriminator" not in _trains(term_grads, n), n
+  assert _trains(term_grads, "creator_adv") == _trains(term_grads, "creator_l2") == {"creator"}
+  # Without d's loss the creator still learns, as do follower and speaker.
+  assert _trains(term_grads, *others) == {"creator", "follower", "speaker"}
+
+
+def test_gradient_routing_counterfactual_task_losses_reach_creator(term_grads):
+  cfg, _ = term_grads
+  # The follower IL and speaker NLL on Ē reach the creator through the scene they read.
+  assert _trains(term_grads, "cf_il") == {"creator", "follower"}
+  assert _trains(term_grads, "cf_nll") == {"creator", "speaker"}
+  # The factual environment's terms never see the creator's scene.
+  factual = [n for n in _terms(cfg) if not n.startswith(("cf_", "creator_", "disc"))]
+  for n in factual:
+    assert "creator" not in _trains(term_grads, n), n
+  assert _trains(term_grads, *factual) == {"follower", "speaker"}
 
 
 # --- learning -----------------------------------------------------------------------------------
