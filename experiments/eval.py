@@ -21,7 +21,7 @@ import sys
 import jax
 import numpy as np
 
-from cccjax import baselines, evaluate, metrics, sim
+from cccjax import baselines, evaluate, metrics, sim, train
 from cccjax.data import dataset as dataset_lib
 from experiments.cli import DEFAULT_CACHE, UsageError, int_at_least
 
@@ -78,7 +78,7 @@ def restore_run(run: str, splits, which: str = "best", data_dir: str | None = No
                 features: str | None = None, cache_dir: str = DEFAULT_CACHE):
   """(cfg, ds, agents, state, root) rebuilt from a run directory alone: its config.json and
   the `which` checkpoint ("best" falls back to "latest" when no best was saved)."""
-  from cccjax import checkpoint, config as config_lib, train
+  from cccjax import checkpoint, config as config_lib
   path = os.path.join(run, "config.json")
   if not os.path.exists(path):
     raise UsageError(f"--run {run}: not a run directory (no config.json)")
@@ -120,7 +120,8 @@ def evaluate_run(args) -> dict:
     metrics.write_trajectories(args.out, eps.instr_ids, trajs)
   texts = evaluate.split_texts(os.path.join(root, "annotations", f"R2R_{args.split}.json"))
   scores, hyps = evaluate.evaluate_speaker(
-      evaluate.make_speaker_eval(agents.speaker, train.decode_limit(eps.tokens)), state.params["speaker"], world,
+      evaluate.make_speaker_eval(agents.speaker, train.decode_limit(ds.splits["train"].tokens)),
+      state.params["speaker"], world,
       eps, ds.vocab, s.eval_batch, texts)
   if args.captions_out:
     with open(args.captions_out, "w") as f:

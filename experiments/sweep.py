@@ -38,7 +38,10 @@ def parse_args(argv):
   p.add_argument("--check-repeat", dest="check_repeat", action="store_true")
   p.add_argument("--collect", action="store_true",
                  help="tabulate the finished runs under --out; train nothing")
+  p.add_argument("--data", choices=("synthetic", "r2r"), default="synthetic")
   p.add_argument("--data_dir")
+  p.add_argument("--features", default="auto",
+                 help="feature store path, 'none' (angle features only) or 'auto', as in run")
   p.add_argument("--cache_dir", default=run_cli.DEFAULT_CACHE)
   return p.parse_args(argv)
 
@@ -58,7 +61,8 @@ def train_one(args, preset: str, seed: int, workdir: str) -> dict:
   path = os.path.join(workdir, "results.json")
   if not os.path.exists(path):
     argv = ["--preset", preset, "--seed", str(seed), "--scale", args.scale, "--workdir", workdir,
-            "--cache_dir", args.cache_dir, "--no-progress"]
+            "--data", args.data, "--features", args.features, "--cache_dir", args.cache_dir,
+            "--no-progress"]
     if args.steps:
       argv += ["--steps", str(args.steps)]
     if args.data_dir:

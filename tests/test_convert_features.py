@@ -310,7 +310,9 @@ def test_real_graph_of_one_scan(tmp_path, capsys, r2r_dir):
 @pytest.mark.slow
 def test_converted_store_of_every_real_scan_trains_a_run(tmp_path, capsys, r2r_dir):
   # The paper setting in small: a TSV for every included viewpoint of the 90 real scans (dim 8
-  # instead of 2048), converted, then a smoke-scale run that reads it with --features.
+  # instead of 2048), converted, then a smoke-scale run on the real R2R splits that reads it
+  # with --features, checkpoints, and is rebuilt from its directory by the eval script.
+  from experiments import eval as eval_cli
   from experiments import run as run_cli
   real = os.path.join(r2r_dir, "connectivity")
   keys = []
@@ -324,14 +326,24 @@ def test_converted_store_of_every_real_scan_trains_a_run(tmp_path, capsys, r2r_d
   rc, _, err = convert(capsys, "--tsv", tsv, "--out", store, "--dim", "8", "--connectivity", real)
   assert rc == 0, err
   run = tmp_path / "run"
-  rc = run_cli.main(["--preset", "sf_base", "--scale", "smoke", "--steps", "3", "--data", "r2r",
+  rc = run_cli.main(["--preset", "sf_base", "--scale", "smoke", "--steps", "4", "--data", "r2r",
                      "--data_dir", r2r_dir, "--features", store, "--workdir", str(run),
                      "--cache_dir", str(tmp_path / "cache"), "--no-progress"])
   assert rc == 0
   record = json.loads((run / "config.json").read_text())
   assert record["feature_dim"] == 8 and record["data"]["features"] == store
+  assert sorted(int(p.name) for p in (run / "ckpt").iterdir() if p.name.isdigit()) == [3, 4]
   results = json.loads((run / "results.json").read_text())
-  assert results["splits"]["val_unseen"]["follower"]["n"] == 2349
+  assert results["splits"]["val_unseen"]["follower"]["n"] == 2349  # R2R val_unseen instructions
+  rc = eval_cli.main(["--run", str(run), "--checkpoint", "latest", "--split", "val_seen",
+                      "--metrics-out", str(tmp_path / "m.json"), "--cache_dir",
+                      str(tmp_path / "cache")])
+  assert rc == 0
+  # The restored final checkpoint, its features read from the recorded store, scores as the run did.
+  rebuilt = json.loads((tmp_path / "m.json").read_text())
+  final = results["splits"]["val_seen"]["follower"]
+  for k in ("sr", "spl", "ne", "tl"):
+    assert rebuilt[k] == pytest.approx(final[k]), k
 
 
 # --- output safety ----------------------------------------------------------------------------

@@ -22,7 +22,9 @@ from cccjax.data import dataset, r2r
 pytestmark = pytest.mark.slow  # train steps compile here: deselect with -m 'not slow'
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-PRESETS = ("sf_base", "sf_ccc")  # sf_ccc: creator, discriminator, cycle and counterfactual terms
+# sf_ccc holds every term of sf_base (IL, NLL, the factual-only path of the unlabeled batch) besides
+# the creator, discriminator, cycle and counterfactual ones: one 4-device compile for all of them.
+PRESETS = ("sf_ccc",)
 DEVICES = 4
 STEPS = 2  # the second step's losses are computed from the first step's parameters
 SHARES_THE_STEPS = pytest.mark.xdist_group("sharded-steps")  # one worker computes them once

@@ -184,26 +184,43 @@ def test_features_of_another_dimension_are_refused(uninterrupted, tmp_path, caps
   assert rc == 2 and "features of dimension 0" in capsys.readouterr().err
 
 
-@pytest.mark.slow
-def test_real_r2r_without_features_trains_checkpoints_and_evaluates(r2r_dir, tmp_path):
-  # Angle features only: the creator's visual weights have zero size, which orbax cannot store.
-  run = tmp_path / "r2r"
-  rc = run_cli.main(["--preset", "sf_base", "--scale", "smoke", "--steps", "4", "--data", "r2r",
-                     "--data_dir", r2r_dir, "--features", "none", "--workdir", str(run),
-                     "--cache_dir", str(tmp_path / "cache"), "--no-progress"])
-  assert rc == 0
-  assert sorted(int(p.name) for p in (run / "ckpt").iterdir() if p.name.isdigit()) == [3, 4]
-  results = json.loads((run / "results.json").read_text())
-  assert results["splits"]["val_unseen"]["follower"]["n"] == 2349  # R2R val_unseen instructions
-  rc = eval_cli.main(["--run", str(run), "--checkpoint", "latest", "--split", "val_seen",
-                      "--metrics-out", str(tmp_path / "m.json"), "--cache_dir",
-                      str(tmp_path / "cache")])
-  assert rc == 0
-  # The restored final checkpoint (its zero-size leaves from the template) scores as the run did.
-  rebuilt = json.loads((tmp_path / "m.json").read_text())
-  final = results["splits"]["val_seen"]["follower"]
-  for k in ("sr", "spl", "ne", "tl"):
-    assert rebuilt[k] == pytest.approx(final[k]), k
+def test_angle_only_agents_trace_and_checkpoint_bit_for_bit(tiny_world, tmp_path):
+  """With no visual features (--features none, F = 0) sf_ccc's train step traces (shapes only:
+  sf_base's runs at F = 0 train end to end in test_sweep), and its state checkpoints. The
+  creator's visual weights have zero size, which orbax cannot store: they are left out and
+  taken from the template on restore. The state is shaped as init_state makes it and filled
+  with distinct values. A run on the real data end to end, rebuilt from its directory by the
+  eval script: test_convert_features."""
+  import jax
+  from cccjax import checkpoint, config, sim, train
+  from cccjax.data import graphs, r2r
+  ds = tiny_world
+  cfg = config.make_config("sf_ccc", "smoke")
+  agents = train.make_agents(cfg, len(ds.vocab), 0)
+  key = jax.random.key(0, impl=cfg.prng_impl)
+  params = {a: jax.eval_shape(getattr(agents, a).init, key) for a in train.AGENTS}
+  shapes = jax.eval_shape(lambda p, k: train._init_rest(cfg, p, k), params, key)  # init_state's
+  rng = np.random.default_rng(0)
+  fill = lambda x: (jax.random.key(7, impl=cfg.prng_impl)
+                    if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+                    else jax.numpy.asarray(rng.normal(size=x.shape) * 100).astype(x.dtype))
+  state = jax.tree.map(fill, shapes)
+  assert any(x.size == 0 for x in jax.tree.leaves(state.params["creator"]))
+  world = sim.make_world(graphs.with_feature_rows(ds.arrays, ds.index, None))
+  unl = r2r.sample_paths(ds.arrays, ds.index, ds.split_scans("train"), 4, seed=0)
+  out, metrics = jax.eval_shape(train.make_train_step(cfg, agents), world, state,
+                                ds.splits["train"].take(np.arange(4)), unl.take(np.arange(4)))
+  assert jax.tree.structure(out) == jax.tree.structure(state) and "cyc_a_follower" in metrics
+  store = checkpoint.Checkpoints(str(tmp_path / "ckpt"))
+  store.save(state)
+  like = jax.tree.map(fill, shapes)  # other values: what is restored comes from the checkpoint
+  back = checkpoint.Checkpoints(str(tmp_path / "ckpt")).restore(like)
+  assert jax.tree.structure(back) == jax.tree.structure(state)
+  for x, y in zip(jax.tree.leaves(back), jax.tree.leaves(state), strict=True):
+    if jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key):
+      x, y = jax.random.key_data(x), jax.random.key_data(y)
+    assert x.shape == y.shape and x.dtype == y.dtype
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
 def test_bad_command_lines_exit_2(tmp_path, capsys):

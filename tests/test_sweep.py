@@ -1,6 +1,7 @@
 """The sweep: one table over seeds, and the same seed twice gives identical metrics."""
 
 import csv
+import json
 
 import pytest
 
@@ -10,11 +11,14 @@ pytestmark = pytest.mark.slow  # train steps compile here: deselect with -m 'not
 
 
 def test_sweep_over_seeds_with_repeat_check(tiny_world_dir, tmp_path, capsys):
+  # Angle features only: the runs also train, checkpoint and evaluate agents whose visual
+  # weights have zero size (a non-finite loss would stop a run with exit code 3).
   out = tmp_path / "sweep"
   rc = sweep.main(["--preset", "sf_base", "--seeds", "0", "1", "--scale", "smoke", "--steps", "4",
                    "--out", str(out), "--data_dir", tiny_world_dir, "--check-repeat",
-                   "--cache_dir", str(tmp_path / "cache")])
+                   "--features", "none", "--cache_dir", str(tmp_path / "cache")])
   assert rc == 0
+  assert json.loads((out / "sf_base-seed0" / "config.json").read_text())["feature_dim"] == 0
   rows = list(csv.DictReader(open(out / "sweep.csv")))
   assert [r["seed"] for r in rows] == ["0", "1"] and {r["preset"] for r in rows} == {"sf_base"}
   table = (out / "sweep.md").read_text()
