@@ -1,4 +1,4 @@
-"""Data parallelism: a train step over 4 devices (forced host devices, in a subprocess) equals the
+"""Data parallelism: a train step over 2 devices (forced host devices, in a subprocess) equals the
 one-device step; two CPU processes share one mesh through jax.distributed; the run's
 multi-process pieces. With CCCJAX_MULTIPROCESS=1, also a 2-process run end to end (minutes).
 
@@ -23,9 +23,12 @@ pytestmark = pytest.mark.slow  # train steps compile here: deselect with -m 'not
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # sf_ccc holds every term of sf_base (IL, NLL, the factual-only path of the unlabeled batch) besides
-# the creator, discriminator, cycle and counterfactual ones: one 4-device compile for all of them.
+# the creator, discriminator, cycle and counterfactual ones: one 2-device compile for all of them.
 PRESETS = ("sf_ccc",)
-DEVICES = 4
+# Two forced host devices: they are threads of one process whose collectives block XLA:CPU's
+# worker threads (one per core); with 4 devices on 2 cores, two devices waiting in a collective
+# could hold both threads while the others never ran (an abort after 40 s, seen under load).
+DEVICES = 2
 STEPS = 2  # the second step's losses are computed from the first step's parameters
 SHARES_THE_STEPS = pytest.mark.xdist_group("sharded-steps")  # one worker computes them once
 
@@ -72,7 +75,7 @@ def train_steps(preset, ds, world, unl, mesh, built=None) -> dict:
 
 
 def _sharded_main(world_dir, cache_dir, out_dir):
-  """The subprocess: the train steps on a 4-device mesh, and how batches are split."""
+  """The subprocess: the train steps on a 2-device mesh, and how batches are split."""
   assert jax.device_count() == DEVICES, jax.devices()
   mesh = parallel.make_mesh()
   ds = dataset.load_dataset(world_dir, cache_dir=cache_dir)
@@ -86,9 +89,9 @@ def _sharded_main(world_dir, cache_dir, out_dir):
   agents = train.make_agents(cfg, len(ds.vocab), ds.feature_dim)
   step = train.make_train_step(cfg, agents, mesh=mesh)
   _, u = _batches(ds, unl, cfg, 0)
-  six = ds.splits["train"].take(np.arange(6))
-  for name, call in (("shard_batch", lambda: parallel.shard_batch(mesh, six)),
-                     ("step", lambda: step(world, train.init_state(cfg, agents, mesh=mesh), six, u))):
+  odd = ds.splits["train"].take(np.arange(5))
+  for name, call in (("shard_batch", lambda: parallel.shard_batch(mesh, odd)),
+                     ("step", lambda: step(world, train.init_state(cfg, agents, mesh=mesh), odd, u))):
     try:  # before any compilation
       call()
     except ValueError as err:
@@ -112,7 +115,7 @@ def _wait(proc, timeout=900):
 
 @pytest.fixture(scope="module")
 def sharded_and_reference(tiny_world, tiny_world_dir, tmp_path_factory, smoke_step):
-  """The 4-device subprocess runs while this process computes the one-device reference (with the
+  """The 2-device subprocess runs while this process computes the one-device reference (with the
   session's steps: this process has one device)."""
   out_dir = tmp_path_factory.mktemp("sharded")
   proc = _run([sys.executable, __file__, "sharded", tiny_world_dir,
@@ -136,8 +139,8 @@ def sharded_and_reference(tiny_world, tiny_world_dir, tmp_path_factory, smoke_st
 def test_batches_split_in_order_over_the_devices(sharded_and_reference):
   info, _, _ = sharded_and_reference
   assert info["process_rows"] == [0, 8, 1]  # one process: all the rows
-  assert sorted(info["shards"].values()) == [[0, 1], [2, 3], [4, 5], [6, 7]]
-  assert "batch size 6 does not divide over the 4 devices" in info["refused_by_shard_batch"]
+  assert sorted(info["shards"].values()) == [[0, 1, 2, 3], [4, 5, 6, 7]]
+  assert "batch size 5 does not divide over the 2 devices" in info["refused_by_shard_batch"]
   assert "should evenly divide the shape" in info["refused_by_step"]  # jit's own check
 
 
@@ -240,7 +243,7 @@ def test_run_refuses_a_batch_that_does_not_divide(tiny_world_dir, tmp_path):
       [sys.executable, "-m", "experiments.run", "--preset", "sf_base", "--scale", "smoke",
        "--set", "batch=6", "--workdir", str(tmp_path / "w"), "--data_dir", tiny_world_dir,
        "--cache_dir", str(tmp_path / "cache")], cwd=REPO, capture_output=True, text=True,
-      env={**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={DEVICES}"})
+      env={**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"})  # no step runs
   assert out.returncode == 2, out.stderr[-2000:]
   assert "batch size 6 does not divide over the 4 devices" in out.stderr
   assert not (tmp_path / "w").exists()
