@@ -16,7 +16,7 @@ from typing import Any, Callable, Mapping
 from cccjax.constants import LAMBDA_LOGITS
 
 FOLLOWERS = ("seq2seq", "sf", "rcm")
-SCALES = ("smoke", "cpu", "paper")
+SCALES = ("smoke", "cpu", "lowres", "paper")
 
 
 _CHOICES = dict(disc_loss=("bce", "difference"), creator_logit=LAMBDA_LOGITS,
@@ -146,6 +146,9 @@ SCALE_SETTINGS: dict[str, Scale] = {
     "cpu": Scale(world="small", batch=32, unlabeled_batch=16, horizon=10, low_teacher_horizon=32,
                  route_len=8, steps=1200, pretrain_steps=400, eval_every=200,
                  eval_batch=128, lr=1e-3),
+    "lowres": Scale(world="lowres", batch=32, unlabeled_batch=16, horizon=10,
+                    low_teacher_horizon=32, route_len=8, steps=1200, pretrain_steps=800,
+                    eval_every=100, eval_batch=128, lr=1e-3),
     "paper": Scale(world="large", batch=64, unlabeled_batch=64, horizon=35, low_teacher_horizon=60,
                    route_len=20, steps=80000, pretrain_steps=20000,
                    eval_every=1000, eval_batch=256, lr=1e-4),

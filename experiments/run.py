@@ -338,8 +338,11 @@ def _train_holding(args, cfg, data, mesh, workdir, t_start) -> dict:
   from cccjax.models import param_count
 
   primary = parallel.is_primary()  # writes config.json, metrics.jsonl, plots and results
-  ds = dataset_lib.load_dataset(data["root"], splits=("train", "val_seen", "val_unseen"),
-                                features=data["features"], cache_dir=args.cache_dir)
+  # The test split is scored only where it has goals (the synthetic worlds; R2R's does not).
+  splits = ("train", "val_seen", "val_unseen") + (
+      ("test",) if os.path.exists(os.path.join(data["root"], "annotations", "R2R_test.json")) else ())
+  ds = dataset_lib.load_dataset(data["root"], splits=splits, features=data["features"],
+                                cache_dir=args.cache_dir)
   record = dict(config=cfg.to_json(), data=data, feature_dim=ds.feature_dim,
                 versions=versions(), device=device_info())
   resuming = check_run_dir(workdir, record)
@@ -471,17 +474,29 @@ def final_results(cfg, ds, world, agents, state, data, fol_eval, workdir) -> dic
                                         train.decode_limit(ds.splits["train"].tokens))
   train_texts = evaluate.split_texts(os.path.join(data["root"], "annotations", "R2R_train.json"))
   trivial = evaluate.most_frequent_instruction(train_texts)
-  out = {}
-  for split in ("val_seen", "val_unseen"):
+  texts_of = lambda split: evaluate.split_texts(
+      os.path.join(data["root"], "annotations", f"R2R_{split}.json"))
+
+  def agents_on(params, split):
     eps = ds.splits[split]
-    texts = evaluate.split_texts(os.path.join(data["root"], "annotations", f"R2R_{split}.json"))
-    fol, _, trajs = evaluate.evaluate_follower(fol_eval, state.params["follower"], world, eps,
+    fol, _, trajs = evaluate.evaluate_follower(fol_eval, params["follower"], world, eps,
                                                s.eval_batch, ds.index)
+    spk, hyps = evaluate.evaluate_speaker(spk_eval, params["speaker"], world, eps, ds.vocab,
+                                          s.eval_batch, texts_of(split))
+    return fol, trajs, spk, hyps
+
+  scored = [sp for sp in ("val_seen", "val_unseen", "test")
+            if sp in ds.splits and ds.splits[sp].has_goal]
+  out = {}
+  for split in scored:
+    eps = ds.splits[split]
+    texts = texts_of(split)
+    fol, trajs, spk, hyps = agents_on(state.params, split)
     rnd = evaluate.evaluate_baseline(world, eps, "random", cfg.seed)
-    spk, hyps = evaluate.evaluate_speaker(spk_eval, state.params["speaker"], world, eps,
-                                          ds.vocab, s.eval_batch, texts)
     triv = text_metrics.caption_metrics(texts, {p: trivial for p in evaluate.path_groups(eps)})
     out[split] = dict(follower=fol, random=rnd, speaker=spk, trivial_speaker=triv)
+    if split == "test":
+      continue
     # One episode as a picture: ground truth vs follower, human vs generated instruction.
     e, sc = 0, int(eps.scan[0])
     pid = eps.instr_ids[e].rsplit("_", 1)[0]
@@ -497,7 +512,23 @@ def final_results(cfg, ds, world, agents, state, data, fol_eval, workdir) -> dic
   if cfg.method.counterfactual and os.path.exists(landmarks):
     creator = creator_report(cfg, ds, world, agents, state, landmarks, workdir)
   return dict(preset=cfg.preset, scale=cfg.scale, seed=cfg.seed, steps=cfg.num_steps, splits=out,
-              creator=creator)
+              creator=creator, selected=selected_results(state, scored, agents_on, workdir))
+
+
+def selected_results(state, scored, agents_on, workdir) -> dict | None:
+  """The checkpoint of best val_unseen SR (as R2R practice selects one), scored on the held-out
+  test split: nothing on test ever chose it. None without a test split or a best checkpoint."""
+  from cccjax import checkpoint
+  best = checkpoint.Checkpoints(os.path.join(workdir, "ckpt_best"), max_to_keep=1)
+  steps = best.steps()
+  if "test" not in scored or not steps:
+    return None
+  restored = best.restore(state, steps[-1])
+  out = dict(step=int(restored.step), by="val_unseen sr")
+  for split in ("val_unseen", "test"):
+    fol, _, spk, _ = agents_on(restored.params, split)
+    out[split] = dict(follower=fol, speaker=spk)
+  return out
 
 
 def creator_report(cfg, ds, world, agents, state, landmarks_path, workdir) -> dict:
@@ -537,6 +568,20 @@ def results_table(results: dict) -> str:
   for split, r in results["splits"].items():
     for name, key in (("most frequent train instruction", "trivial_speaker"), ("speaker", "speaker")):
       lines.append(f"| {split} | {name} | " + " | ".join(fmt(r[key][k]) for k in TEXT_KEYS) + " |")
+  sel = results.get("selected")
+  if sel:
+    lines += ["", f"Selected by val_unseen SR: the checkpoint of step {sel['step']}, scored on the"
+              " test split (unseen houses, never used for selection).", "",
+              "| checkpoint | split | SR | SPL | NE | OSR | TL | nDTW | BLEU-4 | CIDEr | METEOR |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    final = {"val_unseen": results["splits"]["val_unseen"], "test": results["splits"]["test"]}
+    for name, src in ((f"best (step {sel['step']})", sel), (f"final (step {results['steps']})",
+                                                             final)):
+      for split in ("val_unseen", "test"):
+        r = src[split]
+        lines.append(f"| {name} | {split} | " +
+                     " | ".join(fmt(r["follower"][k]) for k in RESULT_KEYS) + " | " +
+                     " | ".join(fmt(r["speaker"][k]) for k in ("bleu4", "cider", "meteor")) + " |")
   lines.append("")
   lines.append("SPICE: n/a (its Stanford CoreNLP models are a download that is not available here).")
   c = results.get("creator")

@@ -34,6 +34,9 @@ def parse_args(argv):
   p.add_argument("--scale", default="cpu")
   p.add_argument("--steps", type=int_at_least(1))
   p.add_argument("--split", default="val_unseen")
+  p.add_argument("--checkpoint", choices=("final", "best"), default="final",
+                 help="final: the last step's agents; best: the checkpoint of best val_unseen SR"
+                      " (scored on val_unseen or test; needs a world with a test split)")
   p.add_argument("--out", default=os.path.join("runs", "sweep"))
   p.add_argument("--check-repeat", dest="check_repeat", action="store_true")
   p.add_argument("--collect", action="store_true",
@@ -57,8 +60,33 @@ def presets_of(args) -> list[str]:
   return out
 
 
+def foreign_run(workdir: str, preset: str, seed: int, args) -> str | None:
+  """Why the run directory `workdir` holds another sweep's run (protocol, steps or code
+  version), or None when it is this sweep's (or empty)."""
+  import cccjax
+  path = os.path.join(workdir, "config.json")
+  if not os.path.exists(path):
+    return None
+  with open(path) as f:
+    record = json.load(f)
+  cfg, ver = record["config"], record["versions"]
+  want = dict(preset=preset, seed=seed, scale=args.scale, steps=args.steps)
+  got = {k: cfg.get(k) for k in want}
+  if got != want:
+    return ", ".join(f"{k} {got[k]!r} (this sweep: {want[k]!r})" for k in want if got[k] != want[k])
+  if (ver.get("cccjax"), ver.get("format")) != (cccjax.__version__, run_cli.FORMAT_VERSION):
+    return (f"cccjax {ver.get('cccjax')} format {ver.get('format')} (this code:"
+            f" {cccjax.__version__} format {run_cli.FORMAT_VERSION})")
+  return None
+
+
 def train_one(args, preset: str, seed: int, workdir: str) -> dict:
   path = os.path.join(workdir, "results.json")
+  why = foreign_run(workdir, preset, seed, args)
+  if why:
+    print(f"error: {workdir} holds a run of another protocol or code version: {why}; nothing"
+          " was overwritten (use another --out)", file=sys.stderr)
+    raise SystemExit(2)
   if not os.path.exists(path):
     argv = ["--preset", preset, "--seed", str(seed), "--scale", args.scale, "--workdir", workdir,
             "--data", args.data, "--features", args.features, "--cache_dir", args.cache_dir,
@@ -74,8 +102,15 @@ def train_one(args, preset: str, seed: int, workdir: str) -> dict:
     return json.load(f)
 
 
-def row_of(results: dict, split: str) -> dict:
-  r = results["splits"][split]
+def row_of(results: dict, split: str, checkpoint: str = "final") -> dict:
+  if checkpoint == "best":
+    if not results.get("selected") or split not in results["selected"]:
+      raise SystemExit(f"error: {results['preset']} seed {results['seed']}: no best-checkpoint"
+                       f" scores on {split} (they exist for val_unseen and test, in a world with"
+                       " a test split)")
+    r = results["selected"][split]
+  else:
+    r = results["splits"][split]
   creator = results.get("creator") or {}  # λ against the landmark views (synthetic world)
   return {**{k: r["follower"][k] for k in FOLLOWER},
           **{f"speaker_{k}": r["speaker"][k] for k in SPEAKER},
@@ -107,8 +142,12 @@ def main(argv=None) -> int:
       if args.collect and not os.path.exists(os.path.join(workdir, "results.json")):
         missing.append(f"{preset} seed {seed}")
         continue
+      if args.collect and not rows:  # the first finished run names the protocol to collect
+        with open(os.path.join(workdir, "config.json")) as f:
+          first = json.load(f)["config"]
+        args.scale, args.steps = first["scale"], first["steps"]
       res = train_one(args, preset, seed, workdir)
-      rows.append(dict(preset=preset, seed=seed, **row_of(res, args.split)))
+      rows.append(dict(preset=preset, seed=seed, **row_of(res, args.split, args.checkpoint)))
   if not rows:
     print(f"error: no finished run under {args.out}", file=sys.stderr)
     return 2
@@ -116,14 +155,15 @@ def main(argv=None) -> int:
     w = csv.DictWriter(f, fieldnames=list(rows[0]))
     w.writeheader()
     w.writerows(rows)
-  table = summary_table(rows, args.split)
+  table = summary_table(rows, args.split + ("" if args.checkpoint == "final" else
+                                            ", checkpoint of best val_unseen SR"))
   if missing:
     table += "\n\nNot finished: " + ", ".join(missing) + "."
   if args.check_repeat and not args.collect:
     preset, seed = rows[0]["preset"], rows[0]["seed"]
     again_dir = os.path.join(args.out, f"{preset}-seed{seed}-repeat")
     shutil.rmtree(again_dir, ignore_errors=True)
-    again = row_of(train_one(args, preset, seed, again_dir), args.split)
+    again = row_of(train_one(args, preset, seed, again_dir), args.split, args.checkpoint)
     same = all(again[k] == rows[0][k] for k in again)
     table += (f"\n\nReproducibility: {preset} seed {seed} trained twice gives "
               f"{'identical' if same else 'DIFFERENT'} metrics.")

@@ -144,6 +144,29 @@ def test_eval_rebuilds_agents_from_the_run_directory(uninterrupted, tmp_path, ca
 
 
 @shares_the_run
+def test_best_val_unseen_checkpoint_is_scored_on_the_test_split(uninterrupted, tmp_path):
+  ref, base, _ = uninterrupted
+  results = json.loads((ref / "results.json").read_text())
+  evals = [json.loads(line) for line in (ref / "metrics.jsonl").read_text().splitlines()]
+  evals = [r for r in evals if r["kind"] == "eval"]
+  sel = results["selected"]
+  # The first evaluation of the highest val_unseen SR: selection never looks at test.
+  best = max(evals, key=lambda r: (r["val_unseen"]["sr"], -r["step"]))
+  assert sel["step"] == best["step"] and sel["by"] == "val_unseen sr"
+  assert sel["val_unseen"]["follower"]["sr"] == pytest.approx(best["val_unseen"]["sr"])
+  assert results["splits"]["test"]["follower"]["n"] == sel["test"]["follower"]["n"] > 0
+  # The eval script, from the run directory's best checkpoint, gives the same test numbers.
+  met = tmp_path / "m.json"
+  assert eval_cli.main(["--run", str(ref), "--split", "test", "--checkpoint", "best",
+                        "--metrics-out", str(met), "--cache_dir", str(base / "cache")]) == 0
+  m = json.loads(met.read_text())
+  for k in ("sr", "spl", "ne", "ndtw"):
+    assert m[k] == pytest.approx(sel["test"]["follower"][k]), k
+  assert m["speaker"]["bleu4"] == pytest.approx(sel["test"]["speaker"]["bleu4"])
+  assert "| best (step " in (ref / "results.md").read_text()
+
+
+@shares_the_run
 def test_creator_probe_splits_the_push_on_lambda_by_term(uninterrupted, tmp_path, capsys):
   from experiments import creator_probe
   ref, base, _ = uninterrupted

@@ -34,3 +34,18 @@ def test_sweep_over_seeds_with_repeat_check(tiny_world_dir, tmp_path, capsys):
   assert "Not finished: sf_base seed 5." in collected and not (out / "sf_base-seed5").exists()
   assert sweep.main(["--preset", "sf_ccc", "--out", str(out), "--collect"]) == 2
   assert "no finished run" in capsys.readouterr().err
+  # The same directory asked for another protocol (here: steps) is refused before any training.
+  before = (out / "sf_base-seed0" / "metrics.jsonl").read_text()
+  with pytest.raises(SystemExit) as exit_:
+    sweep.main(["--preset", "sf_base", "--seeds", "0", "--scale", "smoke", "--steps", "5",
+                "--out", str(out), "--data_dir", tiny_world_dir, "--features", "none"])
+  assert exit_.value.code == 2
+  err = capsys.readouterr().err
+  assert "sf_base-seed0 holds a run of another protocol" in err and "steps 4 (this sweep: 5)" in err
+  assert (out / "sf_base-seed0" / "metrics.jsonl").read_text() == before
+  # Best-checkpoint rows read the test split's scores of the checkpoint chosen on val_unseen.
+  assert sweep.main(["--preset", "sf_base", "--seeds", "0", "1", "--out", str(out), "--collect",
+                     "--split", "test", "--checkpoint", "best"]) == 0
+  best = list(csv.DictReader(open(out / "sweep.csv")))
+  res = json.loads((out / "sf_base-seed0" / "results.json").read_text())
+  assert float(best[0]["sr"]) == pytest.approx(res["selected"]["test"]["follower"]["sr"])

@@ -47,10 +47,11 @@ _SCALES = {
                 speaker_dropout=0.3),
     "smoke": dict(wemb=16, hidden=32, aemb=8, low_aemb=8, dot_dim=16),
 }
+_SCALES["lowres"] = _SCALES["cpu"]  # the low-resource protocol changes the data, not the models
 
 
 def model_config(scale: str, vocab_size: int, **overrides) -> ModelConfig:
-  """The sizes of one named scale ('smoke', 'cpu', 'paper'), with optional overrides."""
+  """The sizes of one named scale ('smoke', 'cpu', 'lowres', 'paper'), with optional overrides."""
   if scale not in _SCALES:
     raise ValueError(f"unknown model scale {scale!r}; expected one of {sorted(_SCALES)}")
   return ModelConfig(vocab_size=vocab_size, **{**_SCALES[scale], **overrides})

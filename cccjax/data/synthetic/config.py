@@ -97,6 +97,13 @@ SIZES: dict[str, WorldConfig] = {
         floor_probs=(0.5, 0.5), floor_area=(100.0, 180.0),
         train_paths=2400, val_seen_paths=150, val_unseen_paths=250, test_paths=200,
         feature_dim=64),
+    # A low-resource protocol: few training houses and instructions (the baseline overfits them),
+    # unseen houses as in `small`; unlabeled paths are sampled from the training houses.
+    "lowres": WorldConfig(
+        name="lowres", train_houses=4, val_unseen_houses=6, test_houses=4,
+        floor_probs=(0.5, 0.5), floor_area=(100.0, 180.0),
+        train_paths=200, val_seen_paths=150, val_unseen_paths=250, test_paths=200,
+        feature_dim=64),
     # R2R scale (61 / 11 / 18 scans; 4,675 / 340 / 783 / 1,391 paths).
     "large": WorldConfig(
         name="large", train_houses=60, val_unseen_houses=11, test_houses=18,
