@@ -38,6 +38,8 @@ def parse_args(argv):
                  help="final: the last step's agents; best: the checkpoint of best val_unseen SR"
                       " (scored on val_unseen or test; needs a world with a test split)")
   p.add_argument("--out", default=os.path.join("runs", "sweep"))
+  p.add_argument("--baseline", help="a preset of the sweep: each other preset's paired"
+                 " difference to it on the same seeds, with a bootstrap 95%% interval")
   p.add_argument("--check-repeat", dest="check_repeat", action="store_true")
   p.add_argument("--collect", action="store_true",
                  help="tabulate the finished runs under --out; train nothing")
@@ -132,6 +134,34 @@ def summary_table(rows: list[dict], split: str) -> str:
   return "\n".join(lines)
 
 
+def paired_table(rows: list[dict], baseline: str, keys=("sr", "spl", "speaker_bleu4",
+                                                        "speaker_cider", "speaker_meteor"),
+                 resamples: int = 10_000) -> str:
+  """Each preset minus `baseline` on the same seeds: the mean paired difference, a bootstrap 95%
+  interval over seeds (percentile, fixed generator: the table is reproducible) and how many
+  seeds are positive."""
+  by = {(r["preset"], r["seed"]): r for r in rows}
+  lines = [f"Paired differences to {baseline} (same seeds): mean [bootstrap 95% interval],"
+           " seeds above zero", "", "| preset | seeds | " + " | ".join(keys) + " |",
+           "|---" * (len(keys) + 2) + "|"]
+  for preset in dict.fromkeys(r["preset"] for r in rows):
+    seeds = sorted(s for p, s in by if p == preset and (baseline, s) in by)
+    if preset == baseline or not seeds:
+      continue
+    cells = []
+    for k in keys:
+      pairs = [(by[preset, s][k], by[baseline, s][k]) for s in seeds]
+      d = np.array([a - b for a, b in pairs if a is not None and b is not None], float)
+      if not len(d):
+        cells.append("n/a")
+        continue
+      boot = np.random.default_rng(0).choice(d, (resamples, len(d))).mean(1)
+      lo, hi = np.percentile(boot, [2.5, 97.5])
+      cells.append(f"{d.mean():+.3f} [{lo:+.3f}, {hi:+.3f}] {int((d > 0).sum())}/{len(d)}")
+    lines.append(f"| {preset} | {len(seeds)} | " + " | ".join(cells) + " |")
+  return "\n".join(lines)
+
+
 def main(argv=None) -> int:
   args = parse_args(argv)
   os.makedirs(args.out, exist_ok=True)
@@ -157,6 +187,8 @@ def main(argv=None) -> int:
     w.writerows(rows)
   table = summary_table(rows, args.split + ("" if args.checkpoint == "final" else
                                             ", checkpoint of best val_unseen SR"))
+  if args.baseline:
+    table += "\n\n" + paired_table(rows, args.baseline)
   if missing:
     table += "\n\nNot finished: " + ", ".join(missing) + "."
   if args.check_repeat and not args.collect:

@@ -49,3 +49,22 @@ def test_sweep_over_seeds_with_repeat_check(tiny_world_dir, tmp_path, capsys):
   best = list(csv.DictReader(open(out / "sweep.csv")))
   res = json.loads((out / "sf_base-seed0" / "results.json").read_text())
   assert float(best[0]["sr"]) == pytest.approx(res["selected"]["test"]["follower"]["sr"])
+
+
+def test_paired_differences_pair_seeds_and_bound_the_mean():
+  rows = [dict(preset=p, seed=s, sr=v, spl=v, speaker_bleu4=None, speaker_cider=0.1,
+               speaker_meteor=0.1) for p, s, v in
+          [("sf_base", 0, 0.20), ("sf_base", 1, 0.30), ("sf_base", 2, 0.25),
+           ("sf_bt", 0, 0.23), ("sf_bt", 1, 0.31), ("sf_bt", 2, 0.24), ("sf_bt", 3, 0.9)]]
+  table = sweep.paired_table(rows, "sf_base")
+  line = next(r for r in table.splitlines() if r.startswith("| sf_bt |"))
+  cells = [c.strip() for c in line.strip("|").split("|")]
+  assert cells[1] == "3"  # seed 3 has no baseline run: not paired
+  mean, interval, positive = cells[2].split(" [")[0], cells[2].split("[")[1].split("]")[0], \
+      cells[2].split("] ")[1]
+  assert float(mean) == pytest.approx((0.03 + 0.01 - 0.01) / 3, abs=5e-4) and positive == "2/3"
+  lo, hi = (float(x) for x in interval.split(", "))
+  assert -0.01 <= lo <= float(mean) <= hi <= 0.03  # within the paired differences' range
+  assert cells[4] == "n/a" and cells[5].startswith("+0.000")
+  assert "| sf_base |" not in table
+  assert sweep.paired_table(rows, "sf_base") == table  # a fixed bootstrap generator
