@@ -146,13 +146,13 @@ SCALE_SETTINGS: dict[str, Scale] = {
     "cpu": Scale(world="small", batch=32, unlabeled_batch=16, horizon=10, low_teacher_horizon=32,
                  route_len=8, steps=1200, pretrain_steps=400, eval_every=200,
                  eval_batch=128, lr=1e-3),
-    "lowres": Scale(world="lowres", batch=32, unlabeled_batch=16, horizon=10,
-                    low_teacher_horizon=32, route_len=8, steps=1200, pretrain_steps=800,
-                    eval_every=100, eval_batch=128, lr=1e-3),
     "paper": Scale(world="large", batch=64, unlabeled_batch=64, horizon=35, low_teacher_horizon=60,
                    route_len=20, steps=80000, pretrain_steps=20000,
                    eval_every=1000, eval_batch=256, lr=1e-4),
 }
+# The low-resource protocol: the cpu budget on the `lowres` world, evaluated twice as often.
+SCALE_SETTINGS["lowres"] = dataclasses.replace(SCALE_SETTINGS["cpu"], world="lowres",
+                                               eval_every=100)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import fcntl
+import functools
 import json
 import math
 import os
@@ -474,8 +475,8 @@ def final_results(cfg, ds, world, agents, state, data, fol_eval, workdir) -> dic
                                         train.decode_limit(ds.splits["train"].tokens))
   train_texts = evaluate.split_texts(os.path.join(data["root"], "annotations", "R2R_train.json"))
   trivial = evaluate.most_frequent_instruction(train_texts)
-  texts_of = lambda split: evaluate.split_texts(
-      os.path.join(data["root"], "annotations", f"R2R_{split}.json"))
+  texts_of = functools.lru_cache(maxsize=None)(lambda split: evaluate.split_texts(
+      os.path.join(data["root"], "annotations", f"R2R_{split}.json")))
 
   def agents_on(params, split):
     eps = ds.splits[split]
@@ -512,19 +513,23 @@ def final_results(cfg, ds, world, agents, state, data, fol_eval, workdir) -> dic
   if cfg.method.counterfactual and os.path.exists(landmarks):
     creator = creator_report(cfg, ds, world, agents, state, landmarks, workdir)
   return dict(preset=cfg.preset, scale=cfg.scale, seed=cfg.seed, steps=cfg.num_steps, splits=out,
-              creator=creator, selected=selected_results(state, scored, agents_on, workdir))
+              creator=creator, selected=selected_results(state, out, agents_on, workdir))
 
 
-def selected_results(state, scored, agents_on, workdir) -> dict | None:
+def selected_results(state, final: dict, agents_on, workdir) -> dict | None:
   """The checkpoint of best val_unseen SR (as R2R practice selects one), scored on the held-out
-  test split: nothing on test ever chose it. None without a test split or a best checkpoint."""
+  test split: nothing on test ever chose it. None without a test split or a best checkpoint.
+  `final`: the final state's scores per split, reused when the best checkpoint is the final one."""
   from cccjax import checkpoint
   best = checkpoint.Checkpoints(os.path.join(workdir, "ckpt_best"), max_to_keep=1)
   steps = best.steps()
-  if "test" not in scored or not steps:
+  if "test" not in final or not steps:
     return None
+  out = dict(step=steps[-1], by="val_unseen sr")
+  if steps[-1] == int(state.step):
+    return {**out, **{sp: dict(follower=final[sp]["follower"], speaker=final[sp]["speaker"])
+                      for sp in ("val_unseen", "test")}}
   restored = best.restore(state, steps[-1])
-  out = dict(step=int(restored.step), by="val_unseen sr")
   for split in ("val_unseen", "test"):
     fol, _, spk, _ = agents_on(restored.params, split)
     out[split] = dict(follower=fol, speaker=spk)

@@ -62,15 +62,23 @@ def presets_of(args) -> list[str]:
   return out
 
 
+def _record_of(workdir: str) -> dict:
+  """A run directory's config.json; a malformed one exits 2 naming it."""
+  from cccjax.data.jsonio import read_json
+  try:
+    return read_json(os.path.join(workdir, "config.json"), ValueError, "no config.json")
+  except ValueError as e:
+    print(f"error: {e}", file=sys.stderr)
+    raise SystemExit(2) from None
+
+
 def foreign_run(workdir: str, preset: str, seed: int, args) -> str | None:
   """Why the run directory `workdir` holds another sweep's run (protocol, steps or code
   version), or None when it is this sweep's (or empty)."""
   import cccjax
-  path = os.path.join(workdir, "config.json")
-  if not os.path.exists(path):
+  if not os.path.exists(os.path.join(workdir, "config.json")):
     return None
-  with open(path) as f:
-    record = json.load(f)
+  record = _record_of(workdir)
   cfg, ver = record["config"], record["versions"]
   want = dict(preset=preset, seed=seed, scale=args.scale, steps=args.steps)
   got = {k: cfg.get(k) for k in want}
@@ -173,8 +181,7 @@ def main(argv=None) -> int:
         missing.append(f"{preset} seed {seed}")
         continue
       if args.collect and not rows:  # the first finished run names the protocol to collect
-        with open(os.path.join(workdir, "config.json")) as f:
-          first = json.load(f)["config"]
+        first = _record_of(workdir)["config"]
         args.scale, args.steps = first["scale"], first["steps"]
       res = train_one(args, preset, seed, workdir)
       rows.append(dict(preset=preset, seed=seed, **row_of(res, args.split, args.checkpoint)))
