@@ -7,12 +7,13 @@ compiles once and serves every split.
 from __future__ import annotations
 
 import collections
+import functools
 from typing import Callable
 
 import jax
 import numpy as np
 
-from cccjax import baselines, metrics, rollout, sim, text_metrics
+from cccjax import baselines, metrics, rollout, sim, text_metrics, xla
 from cccjax.constants import LEVEL_ROW, NUM_HEADINGS, PAD, VIEW_STEP
 from cccjax.data.r2r import Episodes
 from cccjax.data.vocab import Vocab
@@ -34,7 +35,7 @@ def view_angles(views):
 def make_follower_eval(follower, horizon: int) -> Callable:
   """(params, world, batch) -> (per-episode metrics, nodes, views, valid), jitted."""
 
-  @jax.jit
+  @functools.partial(jax.jit, compiler_options=xla.compiler_options())
   def run(params, world: sim.World, batch: dict):
     tokens = batch["tokens"]
     ro = rollout.follow(follower, params, world, batch, tokens, tokens != PAD, jax.random.key(0),
@@ -91,7 +92,7 @@ def path_groups(episodes: Episodes) -> dict[str, list[int]]:
 
 
 def make_speaker_eval(speaker, max_len: int) -> Callable:
-  @jax.jit
+  @functools.partial(jax.jit, compiler_options=xla.compiler_options())
   def run(params, world: sim.World, batch: dict):
     route = rollout.route_of_batch(world, batch)
     mem, mask = speaker.encode(params, route.pano, route.act, route.mask)
@@ -138,7 +139,7 @@ def make_creator_eval(creator, use_reference: bool) -> Callable:
   """(params, world, batch, key) -> (λ (B, T, 36), route mask (B, T)); the reference scene of
   each episode is another episode's route at the same step (a fixed permutation per key)."""
 
-  @jax.jit
+  @functools.partial(jax.jit, compiler_options=xla.compiler_options())
   def run(params, world: sim.World, batch: dict, key):
     route = rollout.route_of_batch(world, batch)
     B = route.mask.shape[0]

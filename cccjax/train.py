@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from cccjax import losses, parallel, rollout, sim
+from cccjax import losses, parallel, rollout, sim, xla
 from cccjax.config import BASE, Config, Method
 from cccjax.constants import PAD
 from cccjax.models import (Creator, Discriminator, Follower, Speaker, make_creator,
@@ -328,7 +328,7 @@ def make_train_step(cfg: Config, agents: Agents, method: Method | None = None,
   # ValueError (parallel.shard_batch refuses it first, with the sizes to use).
   rep, data = parallel.replicated(mesh), parallel.batch_sharding(mesh)
   return jax.jit(train_step, donate_argnums=(1,), in_shardings=(rep, rep, data, data),
-                 out_shardings=(rep, rep))
+                 out_shardings=(rep, rep), compiler_options=xla.compiler_options())
 
 
 def make_phased_step(cfg: Config, agents: Agents, mesh: jax.sharding.Mesh | None = None

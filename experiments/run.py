@@ -154,11 +154,13 @@ def versions() -> dict:
 
 def device_info() -> dict:
   import jax
+  from cccjax import xla
   d = jax.devices()[0]
   return dict(platform=d.platform, kind=d.device_kind, count=jax.device_count(),
               processes=jax.process_count(),
               cpu=platform.processor() or platform.machine(), cores=os.cpu_count(),
-              xla_flags=os.environ.get("XLA_FLAGS", ""))
+              xla_flags=os.environ.get("XLA_FLAGS", ""),
+              compiler_options=xla.compiler_options())
 
 
 def refuse_foreign_dir(workdir: str) -> None:

@@ -313,18 +313,24 @@ def term_grads(setup):
   return cfg, call
 
 
+# The tests that read `term_grads` run on one worker: a module fixture is built once per worker.
+SHARES_TERM_GRADS = pytest.mark.xdist_group("term-grads")
+
+
 def _trains(term_grads, *terms) -> set:
   """The agents that the sum of `terms` gives a gradient."""
   g, _, _ = term_grads[1](dict.fromkeys(terms, 1.0))
   return {a for a, v in g.items() if v > 0}
 
 
+@SHARES_TERM_GRADS
 def test_the_loss_is_the_weighted_sum_of_its_terms(term_grads):
   cfg, call = term_grads  # the routing tests below read the terms from this list
   _, total, full = call(_terms(cfg))
   assert total == pytest.approx(full, rel=1e-5)
 
 
+@SHARES_TERM_GRADS
 def test_gradient_routing_creator_and_discriminator(term_grads):
   cfg, _ = term_grads
   # Only the discriminator loss trains d (the creator's L_adv reads a frozen copy), and it trains
@@ -338,6 +344,7 @@ def test_gradient_routing_creator_and_discriminator(term_grads):
   assert _trains(term_grads, *others) == {"creator", "follower", "speaker"}
 
 
+@SHARES_TERM_GRADS
 def test_gradient_routing_counterfactual_task_losses_reach_creator(term_grads):
   cfg, _ = term_grads
   # The follower IL and speaker NLL on Ē reach the creator through the scene they read.
