@@ -30,9 +30,9 @@ PRESETS = ("sf_ccc",)
 # could hold both threads while the others never ran (an abort after 40 s, seen under load).
 DEVICES = 2
 STEPS = 2  # the second step's losses are computed from the first step's parameters
-# One worker computes the steps once, the worker of test_run's end-to-end run: both compile
-# sf_ccc's one-device step, which the second to start then reads from the compilation cache.
-SHARES_THE_STEPS = pytest.mark.xdist_group("uninterrupted-run")
+# One worker computes the steps once: the worker of test_run's end-to-end run and of test_train's
+# sf_ccc steps, which all use sf_ccc's one-device smoke step (built once per worker).
+SHARES_THE_STEPS = pytest.mark.xdist_group("sf-ccc-smoke")
 
 
 def _setup(ds):  # as test_train's fixtures build them

@@ -23,8 +23,9 @@ STEPS = 8  # smoke: checkpoints every 3 steps and at the end, evaluations every 
 
 
 def shares_the_run(test):
-  """Slow, and with parallel workers on the worker of the `uninterrupted` run (one run, not two)."""
-  return pytest.mark.slow(pytest.mark.xdist_group("uninterrupted-run")(test))
+  """Slow, and with parallel workers on the worker of the `uninterrupted` run (one run, not two),
+  which also builds sf_ccc's smoke step for test_parallel and test_train (group "sf-ccc-smoke")."""
+  return pytest.mark.slow(pytest.mark.xdist_group("sf-ccc-smoke")(test))
 
 
 def _cmd(workdir, world_dir, cache_dir, *extra, preset="sf_ccc"):

@@ -248,6 +248,11 @@ def test_a2c_returns_by_hand():
 
 # --- the train step -----------------------------------------------------------------------------
 
+# sf_ccc's smoke step is built once per worker (`smoke_step`): its users share one worker.
+SHARES_SF_CCC_STEP = pytest.mark.xdist_group("sf-ccc-smoke")
+
+
+@SHARES_SF_CCC_STEP
 def test_train_step_traces_once_and_updates_everything(setup, smoke_step):
   ds, world, unl = setup
   cfg, agents, step = smoke_step("sf_ccc")
@@ -387,7 +392,8 @@ def test_follower_and_speaker_learn_a_handful_of_episodes(setup, smoke_step):
 
 # --- every preset ---------------------------------------------------------------------------------
 
-@pytest.mark.parametrize("preset", sorted(config.PRESETS))
+@pytest.mark.parametrize("preset", [pytest.param(p, marks=SHARES_SF_CCC_STEP) if p == "sf_ccc"
+                                    else p for p in sorted(config.PRESETS)])
 def test_one_train_step_of_every_preset(setup, preset, request, smoke_step):
   if preset not in config.TABLE1 and not request.config.getoption("--all-presets"):
     pytest.skip("ablation presets compile for about a minute each: run with --all-presets")
