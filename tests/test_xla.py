@@ -9,8 +9,10 @@ from cccjax import xla
 
 def test_cpu_programs_take_llvm_o1_unless_xla_flags_set_a_level(monkeypatch):
   monkeypatch.delenv("XLA_FLAGS", raising=False)
-  assert jax.default_backend() == "cpu"
   opts = xla.compiler_options()
+  if jax.default_backend() != "cpu":  # other backends keep XLA's own level
+    assert opts is None
+    return
   assert opts == {"xla_backend_optimization_level": xla.CPU_LLVM_LEVEL} and xla.CPU_LLVM_LEVEL == 1
   f = jax.jit(lambda x: jnp.tanh(x) @ x.T, compiler_options=opts)
   x = jnp.arange(12.0).reshape(3, 4) / 10
