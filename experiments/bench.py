@@ -201,12 +201,20 @@ def without_remat():
     jax.checkpoint = real
 
 
+def traced(fn, *args):
+  """The closed jaxpr of fn(*args). A jitted fn is traced by its own `.trace`: inside make_jaxpr
+  it would be a nested jit, and JAX refuses compiler_options there (cccjax/xla.py)."""
+  import jax
+  if hasattr(fn, "trace"):
+    return fn.trace(*args).jaxpr
+  return jax.make_jaxpr(fn)(*args)
+
+
 def model_flops(make_fn, *args) -> dict:
   """jaxpr_flops of a function built and traced without remat. Built afresh: jax caches traces of
   the transformed closures inside a function it has traced before, remat included."""
-  import jax
   with without_remat():
-    return jaxpr_flops(jax.make_jaxpr(make_fn())(*args))
+    return jaxpr_flops(traced(make_fn(), *args))
 
 
 def _sync_time(fn, *args) -> float:
@@ -327,7 +335,7 @@ def bench_train(preset: str, scale: str, batch: int, steps: int, warmup: int,
   flops_xla = xla_flops(compiled)
   mem = memory_mb(compiled)
   counts = model_flops(lambda: train.make_train_step(cfg, s["agents"]), *args)
-  executed = jaxpr_flops(jax.make_jaxpr(step)(*args))
+  executed = jaxpr_flops(traced(step, *args))
   rate = matmul_rate()
   train.release_host_memory()  # as the run's step does after compiling
 
@@ -399,14 +407,17 @@ def bench_seeds(preset: str, scale: str, batch: int, seeds: int, steps: int,
   `seeds` stacked states (jax.vmap of train_step, the world shared) against one plain step."""
   import jax
   import jax.numpy as jnp
-  from cccjax import train
+  from cccjax import train, xla
   s = build_setup(preset, scale, batch, cache_dir)
   cfg, world, agents = s["cfg"], s["world"], s["agents"]
   step = train.make_train_step(cfg, agents)
   states = [train.init_state(dataclasses.replace(cfg, seed=i), agents) for i in range(seeds)]
   stacked = jax.tree.map(lambda *x: jnp.stack(x), *states)
   rows = lambda b: jax.tree.map(lambda x: np.stack([x] * seeds), b)
-  many = jax.jit(jax.vmap(step, in_axes=(None, 0, 0, 0)), donate_argnums=(1,))
+  # The step's own function under vmap (a jit with compiler_options cannot be nested), compiled
+  # with the same options.
+  many = jax.jit(jax.vmap(step.__wrapped__, in_axes=(None, 0, 0, 0)), donate_argnums=(1,),
+                 compiler_options=xla.compiler_options())
   out = dict(kind="seeds", preset=preset, scale=scale, batch=cfg.batch_size, seeds=seeds)
   for name, fn, state, lab, unl in (("one", step, s["state"], s["lab"], s["unl"]),
                                     ("vmapped", many, stacked, rows(s["lab"]), rows(s["unl"]))):
@@ -513,7 +524,7 @@ def _timed_piece(name: str, fn, args, grad_argnums, repeats: int) -> dict:
   row["compile_fwd_s"] = time.perf_counter() - t
   jax.block_until_ready(c(*args))
   row["fwd_ms"] = 1e3 * _median_time(c, *args, repeats=repeats)
-  row["gflop_fwd"] = jaxpr_flops(jax.make_jaxpr(fn)(*args))["total"] / 1e9
+  row["gflop_fwd"] = jaxpr_flops(traced(fn, *args))["total"] / 1e9
   if grad_argnums:
     both = jax.jit(jax.value_and_grad(fn, argnums=grad_argnums))
     t = time.perf_counter()
@@ -522,7 +533,7 @@ def _timed_piece(name: str, fn, args, grad_argnums, repeats: int) -> dict:
     row["temp_mb_fwdbwd"] = memory_mb(c).get("temp_mb")
     jax.block_until_ready(c(*args))
     row["fwdbwd_ms"] = 1e3 * _median_time(c, *args, repeats=repeats)
-    row["gflop_fwdbwd"] = jaxpr_flops(jax.make_jaxpr(both)(*args))["total"] / 1e9
+    row["gflop_fwdbwd"] = jaxpr_flops(traced(both, *args))["total"] / 1e9
   else:
     row["fwdbwd_ms"], row["gflop_fwdbwd"] = row["fwd_ms"], row["gflop_fwd"]
   return row
