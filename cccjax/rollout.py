@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from cccjax import sim
 from cccjax.constants import LOW_STOP, NUM_VIEWS
 from cccjax.models.follower import LOW_START, Follower, LowObs
-from cccjax.models.layers import save_random_bits, skip_step, step_keys
+from cccjax.models.layers import categorical, save_random_bits, skip_step, step_keys
 
 MODES = ("teacher", "sample", "greedy")
 
@@ -173,7 +173,7 @@ def _follow(follower, params, world, batch, tokens, tok_mask, key, mode, horizon
     if mode == "teacher":
       action = teacher
     elif mode == "sample":
-      action = jax.random.categorical(keys[1], logp_all, axis=-1)
+      action = categorical(keys[1], logp_all)
     else:
       action = jnp.argmax(logp_all, axis=-1)
     action = action.astype(jnp.int32)

@@ -121,6 +121,15 @@ def _env_mask(key, batch: int, feat_dim: int, p: float):
   return jnp.broadcast_to(keep, (batch, feat_dim))
 
 
+def _sample_and_score(spk, params, memory, mem_mask, key, max_len: int):
+  """A speaker sample X̂ (no gradient) and its per-token log P(X̂ | route) with the gradient of
+  the sampling policy (the same dropout masks), by teacher forcing (Speaker.score)."""
+  sg = jax.lax.stop_gradient
+  dec = spk.sample(sg(params), sg(memory), mem_mask, key, max_len, train=True)
+  dec = dec._replace(tokens=sg(dec.tokens))
+  return dec, spk.score(params, memory, mem_mask, dec, key, train=True)
+
+
 def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
   """loss(params, world, baselines, labeled, unlabeled, key) -> (scalar, aux)."""
   fol, spk, cre, dis = agents.follower, agents.speaker, agents.creator, agents.discriminator
@@ -173,8 +182,9 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
                    score_x=t.score)
     texts = [(X, Xm)]
     if method.cycle_a:
-      dec = spk.sample(params["speaker"], mem, mem_mask, k(6), decode_limit(X), train=True)
-      texts.append((jax.lax.stop_gradient(dec.tokens), dec.tok_mask))
+      dec, dec_logp = _sample_and_score(spk, params["speaker"], mem, mem_mask, k(6),
+                                        decode_limit(X))
+      texts.append((dec.tokens, dec.tok_mask))
     L = max(x.shape[1] for x, _ in texts)
     toks = _cat([_pad_tokens(x, L) for x, _ in texts])
     tmask = _cat([_pad_tokens(m, L) for _, m in texts])
@@ -185,7 +195,7 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
     if method.cycle_a:
       ro_a = rollout.batch_slice(ro_t, N, 2 * N)
       t = jax.vmap(functools.partial(losses.batched_cycle_term, follower_scores=True))(
-          by_env(ro_a.logp.T), by_env(ro_a.mask.T), by_env(dec.logp), by_env(dec.mask), bl_f)
+          by_env(ro_a.logp.T), by_env(ro_a.mask.T), by_env(dec_logp), by_env(dec.mask), bl_f)
       out.update(cyc_a_follower=t.scorer.mean(-1), cyc_a_speaker=t.sampler.mean(-1),
                  score_a=t.score)
     return out
@@ -265,11 +275,11 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
       if method.cycle_u:
         mu, mmu = spk.encode(params["speaker"], Xu_route.pano, Xu_route.act, Xu_route.mask,
                              k(23), True)
-        dec = spk.sample(params["speaker"], mu, mmu, k(24), decode_limit(unl["tokens"]),
-                         train=True)
-        ro = rollout.follow(fol, params["follower"], world, unl, jax.lax.stop_gradient(dec.tokens),
-                            dec.tok_mask, k(25), "teacher", teacher_horizon or P)
-        t = losses.batched_cycle_term(ro.logp.T, ro.mask.T, dec.logp, dec.mask,
+        dec, dec_logp = _sample_and_score(spk, params["speaker"], mu, mmu, k(24),
+                                          decode_limit(unl["tokens"]))
+        ro = rollout.follow(fol, params["follower"], world, unl, dec.tokens, dec.tok_mask, k(25),
+                            "teacher", teacher_horizon or P)
+        t = losses.batched_cycle_term(ro.logp.T, ro.mask.T, dec_logp, dec.mask,
                                       baselines["u"], True)
         aux.update(cyc_u_follower=t.scorer.mean(), cyc_u_speaker=t.sampler.mean(),
                    score_u=t.score)

@@ -745,9 +745,9 @@ def profile_pieces(s: dict, repeats: int) -> list[dict]:
     mem, mm = jax.jit(lambda p: spk.encode(p, route.pano, route.act, route.mask, key, True))(
         params["speaker"])
 
-    def decode(p, k):
-      return jnp.sum(spk.sample(p, mem, mm, k, train.decode_limit(X), train=True).logp)
-    add(f"[E] speaker sampled decoding (B={B}, {train.decode_limit(X) - 1} steps)",
+    def decode(p, k):  # the sample (no gradient) and its teacher-forced score, as make_loss
+      return jnp.sum(train._sample_and_score(spk, p, mem, mm, k, train.decode_limit(X))[1])
+    add(f"[E] speaker sampled decoding + scoring (B={B}, {train.decode_limit(X) - 1} steps)",
         lambda p: jax.vmap(decode, in_axes=(None, 0))(p, keys).sum(), (params["speaker"],))
   nt = 2 if method.cycle_a else 1
   toks = train._cat([X] * nt)
@@ -769,8 +769,8 @@ def profile_pieces(s: dict, repeats: int) -> list[dict]:
 
     def u_speaker(p):
       mu, mmu = spk.encode(p, ur.pano, ur.act, ur.mask, key, True)
-      return jnp.sum(spk.sample(p, mu, mmu, key, lu, train=True).logp)
-    add(f"unlabeled speaker encode + sampled decoding (B={Bu}, {lu - 1} steps)",
+      return jnp.sum(train._sample_and_score(spk, p, mu, mmu, key, lu)[1])
+    add(f"unlabeled speaker encode + sampled decoding + scoring (B={Bu}, {lu - 1} steps)",
         u_speaker, (params["speaker"],))
     dec = jax.jit(lambda p: spk.sample(p, *spk.encode(p, ur.pano, ur.act, ur.mask, key, True),
                                        key, lu, train=True))(params["speaker"])

@@ -11,8 +11,9 @@ import pytest
 from cccjax.constants import ANGLE_FEAT_DIM, EOS, NUM_LOW_ACTIONS, NUM_VIEWS, PAD, UNK
 from cccjax.models import (LowObs, PanoObs, make_creator, make_discriminator, make_follower,
                            make_speaker, mix, model_config, rebuild_action, record_action)
-from cccjax.models.layers import (LSTM, Dropout, SeqEncoder, SoftDotAttention, keep_mask,
-                                  masked_max, masked_softmax, reverse_valid, rngs_for, zero_state)
+from cccjax.models.layers import (LSTM, Dropout, SeqEncoder, SoftDotAttention, categorical,
+                                  keep_mask, masked_max, masked_softmax, reverse_valid, rngs_for,
+                                  sequence_keep_mask, zero_state)
 
 VOCAB = 12
 BOS = VOCAB - 1
@@ -211,6 +212,28 @@ def test_dropout_masks():
   np.testing.assert_allclose(y[..., :5][kept], np.asarray(x)[..., :5][kept] / 0.6, rtol=1e-6)
   assert 0.45 < kept.mean() < 0.75
   np.testing.assert_array_equal(np.asarray(drop.apply({}, x, True)), np.asarray(x))
+  # A sequence mask: one step at position t is the whole sequence's slice t (decoding and
+  # teacher forcing draw the same dropout), and other positions differ.
+  seq = np.asarray(sequence_keep_mask(key(3), (4, 9, 50), 0.6))
+  assert abs(seq.mean() - 0.6) < 0.05
+  at = jax.jit(lambda t: sequence_keep_mask(key(3), (4, 1, 50), 0.6, t))
+  for t in range(9):
+    np.testing.assert_array_equal(np.asarray(at(t))[:, 0], seq[:, t])
+  assert (seq[:, 0] != seq[:, 1]).mean() > 0.3
+
+
+def test_categorical_samples_the_softmax():
+  """layers.categorical: frequencies of softmax(logits), never a -inf entry, a function of the
+  key (10,000 draws per row: 5 standard deviations of 0.005)."""
+  logits = jnp.log(jnp.array([[0.1, 0.2, 0.7, 0.0], [0.25, 0.0, 0.25, 0.5]]))
+  draws = np.asarray(jax.jit(jax.vmap(lambda k: categorical(k, logits)))(
+      jax.random.split(key(0), 10_000)))
+  for row in range(2):
+    freq = np.bincount(draws[:, row], minlength=4) / len(draws)
+    np.testing.assert_allclose(freq, np.exp(np.asarray(logits[row])), atol=0.025)
+  assert not np.any(draws[:, 0] == 3) and not np.any(draws[:, 1] == 1)
+  again = np.asarray(jax.jit(lambda k: categorical(k, logits))(key(0)))
+  np.testing.assert_array_equal(again, np.asarray(jax.jit(lambda k: categorical(k, logits))(key(0))))
 
 
 def test_soft_dot_attention_hand_checked():
@@ -433,6 +456,30 @@ def test_teacher_force_matches_decode_steps():
 
 
 LMAX = 12
+
+
+def test_score_is_the_sampling_policys_log_probability():
+  """Speaker.score teacher-forces a training-mode sample with decode's rng: the same per-token
+  log-probabilities (the same dropout at every position, the banned tokens renormalised), so the
+  same gradient as differentiating the decoding loop; with another rng's dropout they differ."""
+  s, params = speaker()
+  pano, act, rm = route(5)
+
+  def run(p, seed, score_seed):
+    mem, mm = s.encode(p, pano, act, rm, key(1), True)
+    dec = s.sample(p, mem, mm, key(seed), LMAX, train=True)
+    return dec, s.score(p, mem, mm, dec, key(score_seed), True)
+
+  dec, score = fast_jit(run, static_argnums=(1, 2))(params, 7, 7)
+  assert np.asarray(dec.mask).sum() > B  # several words per row
+  close(score, dec.logp)
+  grad = lambda f: fast_jit(jax.grad(f))(params)
+  g_loop = grad(lambda p: jnp.sum(run(p, 7, 7)[0].logp))
+  g_score = grad(lambda p: jnp.sum(run(p, 7, 7)[1]))
+  for a, b in zip(jax.tree.leaves(g_loop), jax.tree.leaves(g_score)):
+    close(b, a, tol=1e-4 * max(1.0, float(np.abs(np.asarray(a)).max())))
+  _, other = fast_jit(run, static_argnums=(1, 2))(params, 7, 8)
+  assert not np.allclose(np.asarray(other), np.asarray(dec.logp), atol=1e-3)
 
 
 def test_sample_stops_after_eos():

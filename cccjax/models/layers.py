@@ -100,21 +100,70 @@ def _mix32(h: jax.Array) -> jax.Array:
   return h ^ (h >> 16)
 
 
+def _hash_bits(key: jax.Array, shape: tuple[int, ...], start: tuple | None = None,
+               strides: tuple[int, ...] | None = None) -> jax.Array:
+  """uint32 bits for every entry of `shape`, a deterministic function of `key` and of the entry's
+  index: index = sum over axes of (iota + start) * stride (default: the flat index of `shape`).
+  The key gives two 32-bit seeds; two hash rounds, so streams of two keys never align."""
+  if strides is None:
+    strides, n = [], 1
+    for size in reversed(shape):
+      strides.insert(0, n)
+      n *= size
+  seed = jax.random.bits(key, (2,), jnp.uint32)
+  index = jnp.zeros(shape, jnp.uint32)
+  for axis, stride in enumerate(strides):
+    pos = jax.lax.broadcasted_iota(jnp.uint32, shape, axis)
+    if start is not None:
+      pos = pos + jnp.asarray(start[axis]).astype(jnp.uint32)
+    index = index + pos * jnp.uint32(stride)  # wraps modulo 2^32: still one hash input per entry
+  return _mix32(_mix32(index ^ seed[0]) + seed[1])
+
+
+def _threshold(keep: float) -> jax.Array:
+  return jnp.uint32(min(int(round(keep * 2.0 ** 32)), 2 ** 32 - 1))
+
+
 def keep_mask(key: jax.Array, shape: tuple[int, ...], keep: float) -> jax.Array:
   """Bool mask of `shape`, each entry True with probability `keep` (to 2^-32), a deterministic
-  function of `key`. The key gives two 32-bit seeds; each entry hashes its flat index with them.
+  function of `key`: each entry hashes its flat index with two seeds drawn from the key.
   Why not jax.random.bernoulli: XLA:CPU's generators cost 3-12 ns per element (60 ms for one
   64 x 36 x 2048 mask, drawn at every rollout step); the hash is fused elementwise integer
   arithmetic (2.6 ms), and under remat it is recomputed, not stored (README, Performance)."""
-  seed = jax.random.bits(key, (2,), jnp.uint32)
-  index = jnp.zeros(shape, jnp.uint32)
-  stride = 1
-  for axis in reversed(range(len(shape))):
-    index = index + jax.lax.broadcasted_iota(jnp.uint32, shape, axis) * jnp.uint32(stride)
-    stride *= shape[axis]
-  h = _mix32(_mix32(index ^ seed[0]) + seed[1])  # two rounds: streams of two keys never align
-  threshold = min(int(round(keep * 2.0 ** 32)), 2 ** 32 - 1)
-  return h < jnp.uint32(threshold)
+  return _hash_bits(key, shape) < _threshold(keep)
+
+
+# Position stride of sequence masks: a mask entry is a function of (row, position, feature), so the
+# mask of one decoding step is the same slice of the whole sequence's mask (sequences shorter
+# than this; longer ones wrap, which only repeats hash inputs 2^12 positions apart).
+MAX_POSITIONS = 4096
+
+
+def sequence_keep_mask(key: jax.Array, shape: tuple[int, int, int], keep: float,
+                       position: jax.Array | int = 0) -> jax.Array:
+  """keep_mask for a (B, T, d) sequence whose first position is `position`: the mask of one
+  step t, shape (B, 1, d) at position t, equals the whole sequence's mask[:, t:t+1] (speaker
+  decoding and the teacher-forced scoring of its samples draw the same dropout)."""
+  b, t, d = shape
+  bits = _hash_bits(key, shape, start=(0, position, 0), strides=(MAX_POSITIONS * d, d, 1))
+  return bits < _threshold(keep)
+
+
+def categorical(key: jax.Array, logits: jax.Array) -> jax.Array:
+  """A sample of the last axis's softmax(logits) (entries at -inf never), as
+  jax.random.categorical by the Gumbel-max trick, with keep_mask's hash bits for the noise:
+  the speaker samples a (B, V) draw at every decoding step, and XLA:CPU's generator spent
+  3-12 ns per element on it (README, Performance). 24 bits of uniform, open interval."""
+  u = ((_hash_bits(key, logits.shape) >> 8).astype(jnp.float32) + 0.5) * (2.0 ** -24)
+  return jnp.argmax(logits - jnp.log(-jnp.log(u)), axis=-1)
+
+
+def sequence_dropout(x: jax.Array, key: jax.Array, rate: float, position: jax.Array | int = 0):
+  """Inverted dropout of a (B, T, d) sequence with `sequence_keep_mask` (see there)."""
+  if rate == 0.0:
+    return x
+  keep = sequence_keep_mask(key, x.shape, 1.0 - rate, position)
+  return jnp.where(keep, x * jnp.asarray(1.0 / (1.0 - rate), x.dtype), 0.0)
 
 
 class Dropout(nn.Module):
@@ -221,10 +270,14 @@ def run_lstms(weights, states, xs: jax.Array, mask: jax.Array, reverse):
   w_h = jnp.stack([w[1] for w in weights])  # (D, H, 4H)
   bias = jnp.stack([w[2] for w in weights])[:, None]  # (D, 1, 4H)
 
+  # The input projections of every step in one matmul, out of the loop: inside it they were a
+  # small matmul per step, forward, recomputed and backward (README, Performance).
+  xw = jnp.einsum("ldbi,dik->ldbk", x, w_in)  # (L, D, B, 4H)
+
   def cell(carry, inp):
     c, h = carry
-    x_t, m_t = inp
-    y = jnp.einsum("dbh,dhk->dbk", h, w_h) + bias + jnp.einsum("dbi,dik->dbk", x_t, w_in)
+    xw_t, m_t = inp
+    y = jnp.einsum("dbh,dhk->dbk", h, w_h) + bias + xw_t
     i, f, g, o = jnp.split(y, 4, axis=-1)
     new_c = jax.nn.sigmoid(f) * c + jax.nn.sigmoid(i) * jnp.tanh(g)
     new_h = jax.nn.sigmoid(o) * jnp.tanh(new_c)
@@ -239,7 +292,7 @@ def run_lstms(weights, states, xs: jax.Array, mask: jax.Array, reverse):
     return skip_step(jnp.any(inp[1]), cell, carry, inp, padding)
 
   init = (jnp.stack([s.c for s in states]), jnp.stack([s.h for s in states]))
-  (c, h), out = jax.lax.scan(body, init, (x, m))  # out: (L, D, B, H)
+  (c, h), out = jax.lax.scan(body, init, (xw, m))  # out: (L, D, B, H)
   finals = [LSTMState(c[d], h[d]) for d in range(D)]
   return finals, [flip(jnp.moveaxis(out[:, d], 0, 1), d) for d in range(D)]
 

@@ -16,8 +16,9 @@ import jax.numpy as jnp
 
 from cccjax.constants import ANGLE_FEAT_DIM, EOS, NUM_VIEWS, PAD, UNK
 from cccjax.models.layers import (Dropout, FeatureDropout, LSTM, LSTMState, ModelConfig, SeqEncoder,
-                                  SoftDotAttention, check_view_dim, rngs_for, save_random_bits,
-                                  skip_step, step_keys, zero_state)
+                                  SoftDotAttention, categorical, check_view_dim, rngs_for,
+                                  save_random_bits, sequence_dropout, skip_step, step_keys,
+                                  zero_state)
 
 
 class Decoded(NamedTuple):
@@ -58,32 +59,41 @@ class SpeakerModule(nn.Module):
     memory = self.drop(self.post_enc(x, route_mask).outputs, deterministic=det)
     return memory, route_mask
 
-  def _readout(self, h: jax.Array, memory: jax.Array, mem_mask: jax.Array, det: bool):
-    # h: (B, ..., H) decoder LSTM outputs -> logits (B, ..., V)
-    h = self.drop(h, deterministic=det)
-    if h.ndim == 3:  # (B, L, H): every position attends over the same memory (einsum broadcasts)
-      memory, mem_mask = memory[:, None], mem_mask[:, None]
-    x = self.mem_att(h, memory, mem_mask).h_tilde
-    return self.proj(self.drop(x, deterministic=det))
+  def _drop(self, x: jax.Array, keys, i: int, position) -> jax.Array:
+    # x: (B, T, d) at positions position..position+T-1: each position's mask is the same whether
+    # it is decoded one step at a time or teacher-forced (layers.sequence_dropout).
+    if keys is None:
+      return x
+    return sequence_dropout(x, keys[i], self.cfg.speaker_dropout, position)
+
+  def _readout(self, h: jax.Array, memory: jax.Array, mem_mask: jax.Array, keys, position):
+    # h: (B, T, H) decoder LSTM outputs -> logits (B, T, V); every position attends over the
+    # same memory (the einsums broadcast).
+    h = self._drop(h, keys, 1, position)
+    x = self.mem_att(h, memory[:, None], mem_mask[:, None]).h_tilde
+    return self.proj(self._drop(x, keys, 2, position))
 
   def decode_step(self, carry: LSTMState, prev_token: jax.Array, memory: jax.Array,
-                  mem_mask: jax.Array, train: bool = False):
-    # prev_token: (B,) int32; memory: (B, T, H); mem_mask: (B, T) -> carry, logits (B, V)
-    det = not train
-    x = self.drop(self.embed(prev_token), deterministic=det)
+                  mem_mask: jax.Array, keys=None, position: jax.Array | int = 0):
+    # prev_token: (B,) int32 at `position` (BOS at 0); memory: (B, T, H); mem_mask: (B, T);
+    # keys: decoder_dropout_keys (None: no dropout) -> carry, logits (B, V) at position + 1
+    x = self._drop(self.embed(prev_token)[:, None], keys, 0, position)[:, 0]
     carry, h = self.dec_lstm(carry, x)
-    return carry, self._readout(h, memory, mem_mask, det)
+    return carry, self._readout(h[:, None], memory, mem_mask, keys, position)[:, 0]
 
   def teacher_force(self, memory: jax.Array, mem_mask: jax.Array, tokens: jax.Array,
-                    tok_mask: jax.Array, train: bool = False):
-    # tokens: (B, L) int32; tok_mask: (B, L) bool -> logp (B, L-1), mask (B, L-1)
-    det = not train
+                    tok_mask: jax.Array, keys=None, decoding_policy: bool = False):
+    # tokens: (B, L) int32; tok_mask: (B, L) bool -> logp (B, L-1), mask (B, L-1).
+    # decoding_policy: log-probs of decode's policy (banned tokens at -inf, the rest renormalised).
     inp, target = tokens[:, :-1], tokens[:, 1:]
-    x = self.drop(self.embed(inp), deterministic=det)
+    x = self._drop(self.embed(inp), keys, 0, 0)
     b = tokens.shape[0]
     # h0 = c0 = 0 (A3); masked steps keep the carry, and their outputs are masked out below.
     _, hs = self.dec_lstm.scan(zero_state(b, self.cfg.hidden), x, tok_mask[:, :-1])
-    logp_all = jax.nn.log_softmax(self._readout(hs, memory, mem_mask, det), axis=-1)
+    logits = self._readout(hs, memory, mem_mask, keys, 0)
+    if decoding_policy:
+      logits = jnp.where(banned_tokens(self.cfg.vocab_size, self.cfg.bos), -jnp.inf, logits)
+    logp_all = jax.nn.log_softmax(logits, axis=-1)
     logp = jnp.take_along_axis(logp_all, target[..., None], axis=-1)[..., 0]
     mask = tok_mask[:, 1:]
     return jnp.where(mask, logp, 0.0), mask
@@ -93,6 +103,28 @@ def _init_all(module: SpeakerModule, pano, act, route_mask, tokens, tok_mask):
   memory, mem_mask = module.encode(pano, act, route_mask)
   module.decode_step(zero_state(tokens.shape[0], module.cfg.hidden), tokens[:, 0], memory, mem_mask)
   return module.teacher_force(memory, mem_mask, tokens, tok_mask)
+
+
+def banned_tokens(vocab: int, bos: int) -> jax.Array:
+  """(V,) bool: the tokens decoding never emits. UNK as in EnvDrop. Choice (paper silent): PAD
+  and BOS too, so that tok_mask is exactly "not PAD" and BOS appears only first."""
+  return jnp.zeros((vocab,), bool).at[jnp.array([PAD, UNK, bos])].set(True)
+
+
+def decoder_dropout_keys(rng: jax.Array | None, train: bool):
+  """The decoder's three dropout keys (word embedding, LSTM output, attended output), the same
+  at every position (the masks are keyed by position, SpeakerModule._drop); None: no dropout."""
+  if not train:
+    return None
+  if rng is None:
+    raise ValueError("train=True needs an rng for dropout")
+  return list(jax.random.split(rng, 3))
+
+
+def _decode_keys(rng: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """decode's dropout rng (one for every position) and sampling key, from its rng."""
+  drop_rng, sample_key = jax.random.split(rng)
+  return drop_rng, sample_key
 
 
 def _safe_entropy(logp: jax.Array) -> jax.Array:
@@ -127,42 +159,43 @@ class Speaker:
                              rngs=rngs_for(rng, train))
 
   def decode_step(self, params, carry: LSTMState, prev_token: jax.Array, memory: jax.Array,
-                  mem_mask: jax.Array, rng: jax.Array | None = None,
-                  train: bool = False) -> tuple[LSTMState, jax.Array]:
-    # -> carry, logits (B, V) float32 (unmasked: UNK is only forbidden when decoding)
-    return self.module.apply(params, carry, prev_token, memory, mem_mask, train,
-                             method="decode_step", rngs=rngs_for(rng, train))
+                  mem_mask: jax.Array, rng: jax.Array | None = None, train: bool = False,
+                  position: jax.Array | int = 0) -> tuple[LSTMState, jax.Array]:
+    # -> carry, logits (B, V) float32 (unmasked: UNK is only forbidden when decoding). The same
+    # rng at every position: dropout is keyed by position (SpeakerModule._drop).
+    return self.module.apply(params, carry, prev_token, memory, mem_mask,
+                             decoder_dropout_keys(rng, train), position, method="decode_step")
 
   def teacher_force(self, params, memory: jax.Array, mem_mask: jax.Array, tokens: jax.Array,
                     tok_mask: jax.Array, rng: jax.Array | None = None,
                     train: bool = False) -> tuple[jax.Array, jax.Array]:
     # -> per-token log P(tokens[:, 1:] | tokens[:, :-1], route) (B, L-1), its mask (B, L-1)
-    return self.module.apply(params, memory, mem_mask, tokens, tok_mask, train,
-                             method="teacher_force", rngs=rngs_for(rng, train))
+    return self.module.apply(params, memory, mem_mask, tokens, tok_mask,
+                             decoder_dropout_keys(rng, train), method="teacher_force")
 
   def decode(self, params, memory: jax.Array, mem_mask: jax.Array, rng: jax.Array | None,
              max_len: int, greedy: bool, train: bool = False, early_exit: bool = True) -> Decoded:
     """Samples (or takes the argmax of) max_len - 1 words after BOS with a fixed-length lax.scan
     whose steps do no work once every row has ended (early_exit=False computes them all: the
-    same outputs bit for bit)."""
+    same outputs bit for bit). To train on a sample's log-probability, differentiate `score`
+    (the same values, teacher-forced) rather than this loop."""
     b = memory.shape[0]
-    vocab = self.module.cfg.vocab_size
-    # UNK is forbidden as in EnvDrop. Choice (paper silent): PAD and BOS too, so that tok_mask is
-    # exactly "not PAD" and BOS appears only first.
-    banned = jnp.zeros((vocab,), bool).at[jnp.array([PAD, UNK, self.bos])].set(True)
+    banned = banned_tokens(self.module.cfg.vocab_size, self.bos)
     if rng is None:
       if not greedy or train:
         raise ValueError("sampling or train=True decoding needs an rng")
       rng = jax.random.key(0)  # unused: greedy, no dropout
+    drop_rng, sample_key = _decode_keys(rng)
+    # Drawn once, outside the loop: the same keys at every position.
+    drop_keys = decoder_dropout_keys(drop_rng, train)
 
-    def body(carry, keys):  # keys: (2,) this step's dropout and sampling keys
+    def body(carry, xs):  # xs: this step's sampling key and position
+      key, t = xs
       lstm, prev, done = carry
-      lstm, logits = self.decode_step(params, lstm, prev, memory, mem_mask, keys[0], train)
+      lstm, logits = self.module.apply(params, lstm, prev, memory, mem_mask, drop_keys, t,
+                                       method="decode_step")
       logp_all = jax.nn.log_softmax(jnp.where(banned, -jnp.inf, logits), axis=-1)
-      if greedy:
-        tok = jnp.argmax(logp_all, axis=-1)
-      else:
-        tok = jax.random.categorical(keys[1], logp_all, axis=-1)
+      tok = jnp.argmax(logp_all, axis=-1) if greedy else categorical(key, logp_all)
       tok = tok.astype(jnp.int32)
       valid = ~done
       logp = jnp.take_along_axis(logp_all, tok[:, None], axis=-1)[:, 0]
@@ -170,14 +203,14 @@ class Speaker:
              jnp.where(valid, _safe_entropy(logp_all), 0.0))
       return (lstm, out[0], done | (tok == EOS)), out
 
-    def finished(carry, keys):  # what `body` returns once every row has emitted EOS
+    def finished(carry, xs):  # what `body` returns once every row has emitted EOS
       zero = jnp.zeros((b,), jnp.float32)
       return carry, (jnp.full((b,), PAD, jnp.int32), jnp.zeros((b,), bool), zero, zero)
 
     def step(carry, xs):
-      keys, t = xs  # early_exit=False: every step computed (as rollout.follow)
+      t = xs[1]  # early_exit=False: every step computed (as rollout.follow)
       active = ~jnp.all(carry[2]) if early_exit else t < max_len
-      return skip_step(active, body, carry, keys, finished)
+      return skip_step(active, body, carry, xs, finished)
 
     # Recomputed in the backward pass from the carry, random bits stored (as rollout.follow).
     step = jax.checkpoint(step, policy=save_random_bits, prevent_cse=False)
@@ -185,11 +218,24 @@ class Speaker:
     # Choice (paper silent): a row that never emits EOS within max_len is not cut with a forced EOS.
     with jax.named_scope("speaker_decode"):  # names the ops in profiles
       _, (toks, valid, logp, ent) = jax.lax.scan(
-          step, start, (step_keys(rng, max_len - 1, 2), jnp.arange(max_len - 1)))
+          step, start, (step_keys(sample_key, max_len - 1, 1)[:, 0], jnp.arange(max_len - 1)))
     toks, valid, logp, ent = (x.T for x in (toks, valid, logp, ent))  # time-major -> (B, Lmax-1)
     tokens = jnp.concatenate([jnp.full((b, 1), self.bos, jnp.int32), toks], axis=1)
     tok_mask = jnp.concatenate([jnp.ones((b, 1), bool), valid], axis=1)
     return Decoded(tokens, tok_mask, logp, valid, ent)
+
+  def score(self, params, memory: jax.Array, mem_mask: jax.Array, dec: Decoded,
+            rng: jax.Array | None, train: bool = False) -> jax.Array:
+    """(B, Lmax-1) log-probabilities of a decoded sample's tokens, 0 where masked: `dec.logp`
+    recomputed by teacher forcing with the rng `decode` was given (the same dropout masks), so
+    that its gradient is the sample's score-function gradient. Differentiating the decoding loop
+    instead runs max_len small recurrent steps backwards; teacher forcing has the LSTM's input
+    projections and the whole readout as a few large matmuls (README, Performance)."""
+    drop_rng = _decode_keys(rng)[0] if train else None
+    logp, _ = self.module.apply(params, memory, mem_mask, jax.lax.stop_gradient(dec.tokens),
+                                dec.tok_mask, decoder_dropout_keys(drop_rng, train), True,
+                                method="teacher_force")
+    return jnp.where(dec.mask, logp, 0.0)
 
   def sample(self, params, memory, mem_mask, rng: jax.Array, max_len: int,
              train: bool = False) -> Decoded:
