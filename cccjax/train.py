@@ -169,22 +169,36 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
     r = _cat([rollout.pad_route(r, T) for r in routes])
     mem_all, mm_all = spk.encode(params["speaker"], r.pano, r.act, r.mask, k(1), True)
     mem, mem_mask = mem_all[:N], mm_all[:N]
-    if not method.bt or method.cycle_x:  # BT's speaker is frozen: no NLL on the labeled data
-      n = len(routes)
-      lp, lm = spk.teacher_force(params["speaker"], mem_all, mm_all, _cat([X] * n),
-                                 _cat([Xm] * n), k(2), True)
+    # One teacher-forced pass of the speaker scores every instruction it is trained on here: X on
+    # each route (NLL; Δ^X's scorer) and, for Δ^A, its own samples X̂ on the ground-truth routes,
+    # decoded (no gradient) with the dropout of their rows in that pass (Speaker.decode).
+    n = len(routes) if not method.bt or method.cycle_x else 0  # BT's speaker is frozen: no NLL
+    tf = [(mem_all[:n * N], mm_all[:n * N], _cat([X] * n), _cat([Xm] * n))] if n else []
+    texts = [(X, Xm)]
+    if method.cycle_a:
+      sg = jax.lax.stop_gradient
+      dec = spk.sample(sg(params["speaker"]), sg(mem), mem_mask, k(2), decode_limit(X),
+                       train=True, first_row=n * N)
+      dec = dec._replace(tokens=sg(dec.tokens))
+      tf.append((mem, mem_mask, dec.tokens, dec.tok_mask))
+      texts.append((dec.tokens, dec.tok_mask))
+    if tf:
+      L = max(t[2].shape[1] for t in tf)
+      policy = jnp.arange(sum(t[2].shape[0] for t in tf)) >= n * N  # the samples' rows
+      lp, lm = spk.teacher_force(params["speaker"], _cat([t[0] for t in tf]),
+                                 _cat([t[1] for t in tf]), _cat([_pad_tokens(t[2], L) for t in tf]),
+                                 _cat([_pad_tokens(t[3], L) for t in tf]), k(2), True,
+                                 decoding_policy=policy)
       if not method.bt:
         out["nll"] = jax.vmap(losses.speaker_nll)(by_env(lp[:N]), by_env(lm[:N]))
       if method.cycle_x:
         t = jax.vmap(functools.partial(losses.batched_cycle_term, follower_scores=False))(
-            by_env(lp[N:]), by_env(lm[N:]), by_env(ro_s.logp.T), by_env(ro_s.mask.T), bl_s)
+            by_env(lp[N:n * N]), by_env(lm[N:n * N]), by_env(ro_s.logp.T), by_env(ro_s.mask.T),
+            bl_s)
         out.update(cyc_x_speaker=t.scorer.mean(-1), cyc_x_follower=t.sampler.mean(-1),
                    score_x=t.score)
-    texts = [(X, Xm)]
-    if method.cycle_a:
-      dec, dec_logp = _sample_and_score(spk, params["speaker"], mem, mem_mask, k(6),
-                                        decode_limit(X))
-      texts.append((dec.tokens, dec.tok_mask))
+      if method.cycle_a:
+        dec_logp = jnp.where(dec.mask, lp[n * N:, :dec.mask.shape[1]], 0.0)
     L = max(x.shape[1] for x, _ in texts)
     toks = _cat([_pad_tokens(x, L) for x, _ in texts])
     tmask = _cat([_pad_tokens(m, L) for _, m in texts])

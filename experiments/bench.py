@@ -52,6 +52,7 @@ import json
 import os
 import platform
 import resource
+import statistics
 import subprocess
 import sys
 import time
@@ -953,6 +954,12 @@ def child_main(spec: dict) -> int:
   source = spec.pop("source_dir", None)
   if source:  # --compare: import cccjax from a checkout of another revision
     sys.path.insert(0, source)
+  cache = spec.pop("compilation_cache", None)
+  if cache:  # --compare --rounds: later rounds load the program round 1 compiled
+    import jax
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
   fn = dict(train=bench_train, eval=bench_eval, sim=bench_sim, seeds=bench_seeds,
             matmul=None)[what]
   if what == "matmul":
@@ -1053,7 +1060,11 @@ def tables(rows: list[dict], mach: dict, note: str) -> str:
       if "error" in b or "error" in w:
         out.append(f"{names} error: {(b.get('error') or w.get('error'))[:120]} | | | |")
         continue
-      out.append(f"{names} {b['step_s']:.3f} / {w['step_s']:.3f} | {b['step_s'] / w['step_s']:.2f}x |"
+      speedup = r.get("speedup") or b["step_s"] / w["step_s"]
+      spread = ""
+      if len(r.get("ratios", [])) > 1:
+        spread = f" ({min(r['ratios']):.2f}-{max(r['ratios']):.2f} over {len(r['ratios'])} rounds)"
+      out.append(f"{names} {b['step_s']:.3f} / {w['step_s']:.3f} | {speedup:.2f}x{spread} |"
                  f" {b['lower_compile_s']:.1f} / {w['lower_compile_s']:.1f} |"
                  f" {b['peak_rss_mb']:.0f} / {w['peak_rss_mb']:.0f} |")
     out += [""]
@@ -1086,23 +1097,36 @@ def tables(rows: list[dict], mach: dict, note: str) -> str:
 
 
 def compare(args, mach: dict, specs: list[dict]) -> int:
-  """--compare REV: every train spec measured with REV's cccjax, then with the working tree's."""
+  """--compare REV: every train spec measured with REV's cccjax, then with the working tree's,
+  --rounds times in alternation (base, tree, base, tree, ...): a machine whose speed drifts
+  between runs (shared hosts) moves both sides alike, and the speedup is the median of the
+  rounds' ratios. Rounds after the first load both programs from a compilation cache."""
   import tempfile
   rows = [run_child(dict(what="matmul"), args.timeout_s)]
-  with tempfile.TemporaryDirectory() as tmp:
+  with tempfile.TemporaryDirectory() as tmp, tempfile.TemporaryDirectory() as cache:
     rev = export_revision(args.compare, tmp)
     for spec in specs:
       label = " ".join(f"{k}={v}" for k, v in spec.items() if k not in ("cache_dir", "data_dir"))
-      pair = {}
-      for side, source in (("base", tmp), ("tree", None)):
-        print(f"[bench] {side} ({rev[:10] if source else 'working tree'}) {label} ...", flush=True)
-        pair[side] = run_child(dict(spec, source_dir=source) if source else spec, args.timeout_s)
-        print("[bench]   " + json.dumps({k: (round(v, 4) if isinstance(v, float) else v)
-                                         for k, v in pair[side].items() if k != "step_times_s"}),
-              flush=True)
+      rounds = {"base": [], "tree": []}
+      for r in range(args.rounds):
+        for side, source in (("base", tmp), ("tree", None)):
+          print(f"[bench] round {r + 1}/{args.rounds} {side}"
+                f" ({rev[:10] if source else 'working tree'}) {label} ...", flush=True)
+          child = dict(spec, source_dir=source) if source else dict(spec)
+          if args.rounds > 1:  # the compile of round 1 is the one reported
+            child["compilation_cache"] = os.path.join(cache, side)
+          rounds[side].append(run_child(child, args.timeout_s))
+          print("[bench]   " + json.dumps({k: (round(v, 4) if isinstance(v, float) else v)
+                                           for k, v in rounds[side][-1].items()
+                                           if k != "step_times_s"}), flush=True)
+      pair = {side: _merge_rounds(runs) for side, runs in rounds.items()}
+      ok = [(b["step_s"], t["step_s"]) for b, t in zip(rounds["base"], rounds["tree"])
+            if "error" not in b and "error" not in t]
       rows.append(dict(kind="compare", revision=rev, preset=spec["preset"], scale=spec["scale"],
                        batch=spec["batch"], world="r2r" if spec.get("data_dir") else "synthetic",
-                       feature_dim=pair["tree"].get("feature_dim", spec.get("feature_dim")), **pair))
+                       feature_dim=pair["tree"].get("feature_dim", spec.get("feature_dim")),
+                       rounds=args.rounds, ratios=[b / t for b, t in ok],
+                       speedup=statistics.median([b / t for b, t in ok]) if ok else None, **pair))
   rows.append(run_child(dict(what="matmul"), args.timeout_s))
   text = tables(rows, mach, args.note)
   with open(os.path.join(args.out, "compare.json"), "w") as f:
@@ -1111,6 +1135,19 @@ def compare(args, mach: dict, specs: list[dict]) -> int:
     f.write(text + "\n")
   print(text)
   return 0
+
+
+def _merge_rounds(runs: list[dict]) -> dict:
+  """One side of a --compare row over its rounds: round 1's record (its compile is a real one),
+  the step time the median of every round's, each round's step time kept."""
+  first = dict(runs[0])
+  good = [r for r in runs if "error" not in r]
+  if "error" in first or not good:
+    return first
+  first["step_s"] = statistics.median([r["step_s"] for r in good])
+  first["step_s_rounds"] = [r["step_s"] for r in good]
+  first["peak_rss_mb"] = max(r["peak_rss_mb"] for r in good)
+  return first
 
 
 def parse_args(argv):
@@ -1133,6 +1170,9 @@ def parse_args(argv):
                  help="with --data r2r: visual feature sizes (2048 ResNet; 512/768 CLIP/ViT; 0 none)")
   p.add_argument("--fresh_batches", action="store_true",
                  help="a new random batch at every timed step (as a run), not one fixed batch")
+  p.add_argument("--rounds", type=int, default=1,
+                 help="--compare: base and tree measured this many times in alternation; the"
+                      " speedup is the median of the rounds' ratios")
   p.add_argument("--compare", metavar="REV",
                  help="time git revision REV's cccjax and the working tree's, one after the other,"
                       " for every train row, and tabulate the ratios")

@@ -481,6 +481,21 @@ def test_score_is_the_sampling_policys_log_probability():
   _, other = fast_jit(run, static_argnums=(1, 2))(params, 7, 8)
   assert not np.allclose(np.asarray(other), np.asarray(dec.logp), atol=1e-3)
 
+  # Decoded as rows 2.. of a teacher-forced batch that scores two ground-truth instructions first
+  # (train.make_loss's single pass): the same log-probs there.
+  def merged(p):
+    mem, mm = s.encode(p, pano, act, rm, key(1), True)
+    dec = s.sample(p, mem, mm, key(7), LMAX, train=True, first_row=2)
+    toks, tm = tokens_padded(LMAX)
+    lp, _ = s.teacher_force(p, jnp.concatenate([mem[:2], mem]), jnp.concatenate([mm[:2], mm]),
+                            jnp.concatenate([toks[:2], dec.tokens]),
+                            jnp.concatenate([tm[:2], dec.tok_mask]), key(7), True,
+                            decoding_policy=jnp.arange(2 + B) >= 2)
+    return dec, jnp.where(dec.mask, lp[2:], 0.0)
+  dec2, score2 = fast_jit(merged)(params)
+  assert not np.array_equal(np.asarray(dec2.tokens), np.asarray(dec.tokens))  # other dropout
+  close(score2, dec2.logp)
+
 
 def test_sample_stops_after_eos():
   s, params = speaker()

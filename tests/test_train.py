@@ -74,8 +74,10 @@ def test_rollout_early_exit_changes_nothing(setup, follower):
   X = b["tokens"]
 
   def run(params, early_exit):
+    # Horizon 80: an untrained follower picks STOP among a few actions at every step, so every
+    # episode stops long before the last 10 steps (at 40 one sampled episode once ran past 30).
     ro = rollout.follow(fol, params, world, b, X, X != PAD, jax.random.key(5),
-                        "sample", 40, early_exit=early_exit)
+                        "sample", 80, early_exit=early_exit)
     return losses.a2c_loss(ro)[0] + jnp.sum(ro.logp), ro
 
   grad = jax.jit(jax.grad(run, has_aux=True), static_argnums=1)

@@ -140,12 +140,13 @@ MAX_POSITIONS = 4096
 
 
 def sequence_keep_mask(key: jax.Array, shape: tuple[int, int, int], keep: float,
-                       position: jax.Array | int = 0) -> jax.Array:
-  """keep_mask for a (B, T, d) sequence whose first position is `position`: the mask of one
-  step t, shape (B, 1, d) at position t, equals the whole sequence's mask[:, t:t+1] (speaker
+                       position: jax.Array | int = 0, row: jax.Array | int = 0) -> jax.Array:
+  """keep_mask for a (B, T, d) block of a sequence batch, starting at row `row` and position
+  `position`: the mask of one step t, shape (B, 1, d) at position t, equals the whole sequence's
+  mask[:, t:t+1], and rows r.. of a batch are rows r.. of any larger batch's mask (speaker
   decoding and the teacher-forced scoring of its samples draw the same dropout)."""
   b, t, d = shape
-  bits = _hash_bits(key, shape, start=(0, position, 0), strides=(MAX_POSITIONS * d, d, 1))
+  bits = _hash_bits(key, shape, start=(row, position, 0), strides=(MAX_POSITIONS * d, d, 1))
   return bits < _threshold(keep)
 
 
@@ -158,11 +159,12 @@ def categorical(key: jax.Array, logits: jax.Array) -> jax.Array:
   return jnp.argmax(logits - jnp.log(-jnp.log(u)), axis=-1)
 
 
-def sequence_dropout(x: jax.Array, key: jax.Array, rate: float, position: jax.Array | int = 0):
+def sequence_dropout(x: jax.Array, key: jax.Array, rate: float, position: jax.Array | int = 0,
+                     row: jax.Array | int = 0):
   """Inverted dropout of a (B, T, d) sequence with `sequence_keep_mask` (see there)."""
   if rate == 0.0:
     return x
-  keep = sequence_keep_mask(key, x.shape, 1.0 - rate, position)
+  keep = sequence_keep_mask(key, x.shape, 1.0 - rate, position, row)
   return jnp.where(keep, x * jnp.asarray(1.0 / (1.0 - rate), x.dtype), 0.0)
 
 

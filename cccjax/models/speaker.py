@@ -59,40 +59,46 @@ class SpeakerModule(nn.Module):
     memory = self.drop(self.post_enc(x, route_mask).outputs, deterministic=det)
     return memory, route_mask
 
-  def _drop(self, x: jax.Array, keys, i: int, position) -> jax.Array:
-    # x: (B, T, d) at positions position..position+T-1: each position's mask is the same whether
-    # it is decoded one step at a time or teacher-forced (layers.sequence_dropout).
+  def _drop(self, x: jax.Array, keys, i: int, position, row=0) -> jax.Array:
+    # x: (B, T, d), rows row.. at positions position..position+T-1: each entry's mask is the same
+    # whether it is decoded one step at a time or teacher-forced (layers.sequence_dropout).
     if keys is None:
       return x
-    return sequence_dropout(x, keys[i], self.cfg.speaker_dropout, position)
+    return sequence_dropout(x, keys[i], self.cfg.speaker_dropout, position, row)
 
-  def _readout(self, h: jax.Array, memory: jax.Array, mem_mask: jax.Array, keys, position):
+  def _readout(self, h: jax.Array, memory: jax.Array, mem_mask: jax.Array, keys, position,
+               row=0):
     # h: (B, T, H) decoder LSTM outputs -> logits (B, T, V); every position attends over the
     # same memory (the einsums broadcast).
-    h = self._drop(h, keys, 1, position)
+    h = self._drop(h, keys, 1, position, row)
     x = self.mem_att(h, memory[:, None], mem_mask[:, None]).h_tilde
-    return self.proj(self._drop(x, keys, 2, position))
+    return self.proj(self._drop(x, keys, 2, position, row))
 
   def decode_step(self, carry: LSTMState, prev_token: jax.Array, memory: jax.Array,
-                  mem_mask: jax.Array, keys=None, position: jax.Array | int = 0):
+                  mem_mask: jax.Array, keys=None, position: jax.Array | int = 0,
+                  first_row: int = 0):
     # prev_token: (B,) int32 at `position` (BOS at 0); memory: (B, T, H); mem_mask: (B, T);
-    # keys: decoder_dropout_keys (None: no dropout) -> carry, logits (B, V) at position + 1
-    x = self._drop(self.embed(prev_token)[:, None], keys, 0, position)[:, 0]
+    # keys: decoder_dropout_keys (None: no dropout), the masks of rows first_row..
+    # -> carry, logits (B, V) at position + 1
+    x = self._drop(self.embed(prev_token)[:, None], keys, 0, position, first_row)[:, 0]
     carry, h = self.dec_lstm(carry, x)
-    return carry, self._readout(h[:, None], memory, mem_mask, keys, position)[:, 0]
+    return carry, self._readout(h[:, None], memory, mem_mask, keys, position, first_row)[:, 0]
 
   def teacher_force(self, memory: jax.Array, mem_mask: jax.Array, tokens: jax.Array,
-                    tok_mask: jax.Array, keys=None, decoding_policy: bool = False):
+                    tok_mask: jax.Array, keys=None, decoding_policy=False):
     # tokens: (B, L) int32; tok_mask: (B, L) bool -> logp (B, L-1), mask (B, L-1).
-    # decoding_policy: log-probs of decode's policy (banned tokens at -inf, the rest renormalised).
+    # decoding_policy: bool or (B,) bool, the rows whose log-probs are decode's policy's (banned
+    # tokens at -inf, the rest renormalised): samples scored beside ground-truth instructions.
     inp, target = tokens[:, :-1], tokens[:, 1:]
     x = self._drop(self.embed(inp), keys, 0, 0)
     b = tokens.shape[0]
     # h0 = c0 = 0 (A3); masked steps keep the carry, and their outputs are masked out below.
     _, hs = self.dec_lstm.scan(zero_state(b, self.cfg.hidden), x, tok_mask[:, :-1])
     logits = self._readout(hs, memory, mem_mask, keys, 0)
-    if decoding_policy:
-      logits = jnp.where(banned_tokens(self.cfg.vocab_size, self.cfg.bos), -jnp.inf, logits)
+    if decoding_policy is not False:
+      rows = jnp.broadcast_to(jnp.asarray(decoding_policy), (b,))[:, None, None]
+      banned = banned_tokens(self.cfg.vocab_size, self.cfg.bos)
+      logits = jnp.where(rows & banned, -jnp.inf, logits)
     logp_all = jax.nn.log_softmax(logits, axis=-1)
     logp = jnp.take_along_axis(logp_all, target[..., None], axis=-1)[..., 0]
     mask = tok_mask[:, 1:]
@@ -113,18 +119,17 @@ def banned_tokens(vocab: int, bos: int) -> jax.Array:
 
 def decoder_dropout_keys(rng: jax.Array | None, train: bool):
   """The decoder's three dropout keys (word embedding, LSTM output, attended output), the same
-  at every position (the masks are keyed by position, SpeakerModule._drop); None: no dropout."""
+  at every position (the masks are keyed by row and position, SpeakerModule._drop), and the
+  same for `teacher_force` and `decode` given one rng; None: no dropout."""
   if not train:
     return None
   if rng is None:
     raise ValueError("train=True needs an rng for dropout")
-  return list(jax.random.split(rng, 3))
+  return list(jax.random.split(rng, 4)[:3])
 
 
-def _decode_keys(rng: jax.Array) -> tuple[jax.Array, jax.Array]:
-  """decode's dropout rng (one for every position) and sampling key, from its rng."""
-  drop_rng, sample_key = jax.random.split(rng)
-  return drop_rng, sample_key
+def _sampling_key(rng: jax.Array) -> jax.Array:
+  return jax.random.split(rng, 4)[3]  # the fourth of decoder_dropout_keys' split
 
 
 def _safe_entropy(logp: jax.Array) -> jax.Array:
@@ -167,33 +172,37 @@ class Speaker:
                              decoder_dropout_keys(rng, train), position, method="decode_step")
 
   def teacher_force(self, params, memory: jax.Array, mem_mask: jax.Array, tokens: jax.Array,
-                    tok_mask: jax.Array, rng: jax.Array | None = None,
-                    train: bool = False) -> tuple[jax.Array, jax.Array]:
-    # -> per-token log P(tokens[:, 1:] | tokens[:, :-1], route) (B, L-1), its mask (B, L-1)
+                    tok_mask: jax.Array, rng: jax.Array | None = None, train: bool = False,
+                    decoding_policy=False) -> tuple[jax.Array, jax.Array]:
+    # -> per-token log P(tokens[:, 1:] | tokens[:, :-1], route) (B, L-1), its mask (B, L-1).
+    # decoding_policy (bool or (B,) bool): rows scored under decode's policy (samples); a
+    # sample decoded with this rng and first_row = its row here gets its decoding log-probs.
     return self.module.apply(params, memory, mem_mask, tokens, tok_mask,
-                             decoder_dropout_keys(rng, train), method="teacher_force")
+                             decoder_dropout_keys(rng, train), decoding_policy,
+                             method="teacher_force")
 
   def decode(self, params, memory: jax.Array, mem_mask: jax.Array, rng: jax.Array | None,
-             max_len: int, greedy: bool, train: bool = False, early_exit: bool = True) -> Decoded:
+             max_len: int, greedy: bool, train: bool = False, early_exit: bool = True,
+             first_row: int = 0) -> Decoded:
     """Samples (or takes the argmax of) max_len - 1 words after BOS with a fixed-length lax.scan
     whose steps do no work once every row has ended (early_exit=False computes them all: the
-    same outputs bit for bit). To train on a sample's log-probability, differentiate `score`
-    (the same values, teacher-forced) rather than this loop."""
+    same outputs bit for bit). Dropout (train=True) is that of rows first_row.. of
+    teacher_force with the same rng. To train on a sample's log-probability, differentiate
+    `score` (or teacher_force with decoding_policy: the same values) rather than this loop."""
     b = memory.shape[0]
     banned = banned_tokens(self.module.cfg.vocab_size, self.bos)
     if rng is None:
       if not greedy or train:
         raise ValueError("sampling or train=True decoding needs an rng")
       rng = jax.random.key(0)  # unused: greedy, no dropout
-    drop_rng, sample_key = _decode_keys(rng)
     # Drawn once, outside the loop: the same keys at every position.
-    drop_keys = decoder_dropout_keys(drop_rng, train)
+    drop_keys, sample_key = decoder_dropout_keys(rng, train), _sampling_key(rng)
 
     def body(carry, xs):  # xs: this step's sampling key and position
       key, t = xs
       lstm, prev, done = carry
       lstm, logits = self.module.apply(params, lstm, prev, memory, mem_mask, drop_keys, t,
-                                       method="decode_step")
+                                       first_row, method="decode_step")
       logp_all = jax.nn.log_softmax(jnp.where(banned, -jnp.inf, logits), axis=-1)
       tok = jnp.argmax(logp_all, axis=-1) if greedy else categorical(key, logp_all)
       tok = tok.astype(jnp.int32)
@@ -231,15 +240,14 @@ class Speaker:
     that its gradient is the sample's score-function gradient. Differentiating the decoding loop
     instead runs max_len small recurrent steps backwards; teacher forcing has the LSTM's input
     projections and the whole readout as a few large matmuls (README, Performance)."""
-    drop_rng = _decode_keys(rng)[0] if train else None
-    logp, _ = self.module.apply(params, memory, mem_mask, jax.lax.stop_gradient(dec.tokens),
-                                dec.tok_mask, decoder_dropout_keys(drop_rng, train), True,
-                                method="teacher_force")
+    logp, _ = self.teacher_force(params, memory, mem_mask, jax.lax.stop_gradient(dec.tokens),
+                                 dec.tok_mask, rng, train, decoding_policy=True)
     return jnp.where(dec.mask, logp, 0.0)
 
   def sample(self, params, memory, mem_mask, rng: jax.Array, max_len: int,
-             train: bool = False) -> Decoded:
-    return self.decode(params, memory, mem_mask, rng, max_len, greedy=False, train=train)
+             train: bool = False, first_row: int = 0) -> Decoded:
+    return self.decode(params, memory, mem_mask, rng, max_len, greedy=False, train=train,
+                       first_row=first_row)
 
   def greedy(self, params, memory, mem_mask, max_len: int, rng: jax.Array | None = None,
              train: bool = False) -> Decoded:
