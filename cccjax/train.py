@@ -121,13 +121,12 @@ def _env_mask(key, batch: int, feat_dim: int, p: float):
   return jnp.broadcast_to(keep, (batch, feat_dim))
 
 
-def _sample_and_score(spk, params, memory, mem_mask, key, max_len: int):
-  """A speaker sample X̂ (no gradient) and its per-token log P(X̂ | route) with the gradient of
-  the sampling policy (the same dropout masks), by teacher forcing (Speaker.score)."""
+def _sample(spk, params, memory, mem_mask, key, max_len: int, first_row: int = 0):
+  """A speaker sample X̂ in training mode, with no gradient: the speaker trains on it through a
+  teacher-forced score with the same rng (the same dropout masks; Speaker.decode, .score)."""
   sg = jax.lax.stop_gradient
-  dec = spk.sample(sg(params), sg(memory), mem_mask, key, max_len, train=True)
-  dec = dec._replace(tokens=sg(dec.tokens))
-  return dec, spk.score(params, memory, mem_mask, dec, key, train=True)
+  return spk.sample(sg(params), sg(memory), mem_mask, key, max_len, train=True,
+                    first_row=first_row)
 
 
 def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
@@ -176,10 +175,7 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
     tf = [(mem_all[:n * N], mm_all[:n * N], _cat([X] * n), _cat([Xm] * n))] if n else []
     texts = [(X, Xm)]
     if method.cycle_a:
-      sg = jax.lax.stop_gradient
-      dec = spk.sample(sg(params["speaker"]), sg(mem), mem_mask, k(2), decode_limit(X),
-                       train=True, first_row=n * N)
-      dec = dec._replace(tokens=sg(dec.tokens))
+      dec = _sample(spk, params["speaker"], mem, mem_mask, k(2), decode_limit(X), n * N)
       tf.append((mem, mem_mask, dec.tokens, dec.tok_mask))
       texts.append((dec.tokens, dec.tok_mask))
     if tf:
@@ -289,8 +285,8 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
       if method.cycle_u:
         mu, mmu = spk.encode(params["speaker"], Xu_route.pano, Xu_route.act, Xu_route.mask,
                              k(23), True)
-        dec, dec_logp = _sample_and_score(spk, params["speaker"], mu, mmu, k(24),
-                                          decode_limit(unl["tokens"]))
+        dec = _sample(spk, params["speaker"], mu, mmu, k(24), decode_limit(unl["tokens"]))
+        dec_logp = spk.score(params["speaker"], mu, mmu, dec, k(24), train=True)
         ro = rollout.follow(fol, params["follower"], world, unl, dec.tokens, dec.tok_mask, k(25),
                             "teacher", teacher_horizon or P)
         t = losses.batched_cycle_term(ro.logp.T, ro.mask.T, dec_logp, dec.mask,

@@ -746,8 +746,9 @@ def profile_pieces(s: dict, repeats: int) -> list[dict]:
     mem, mm = jax.jit(lambda p: spk.encode(p, route.pano, route.act, route.mask, key, True))(
         params["speaker"])
 
-    def decode(p, k):  # the sample (no gradient) and its teacher-forced score, as make_loss
-      return jnp.sum(train._sample_and_score(spk, p, mem, mm, k, train.decode_limit(X))[1])
+    def decode(p, k):  # the sample (no gradient) and its teacher-forced score
+      dec = train._sample(spk, p, mem, mm, k, train.decode_limit(X))
+      return jnp.sum(spk.score(p, mem, mm, dec, k, train=True))
     add(f"[E] speaker sampled decoding + scoring (B={B}, {train.decode_limit(X) - 1} steps)",
         lambda p: jax.vmap(decode, in_axes=(None, 0))(p, keys).sum(), (params["speaker"],))
   nt = 2 if method.cycle_a else 1
@@ -770,7 +771,7 @@ def profile_pieces(s: dict, repeats: int) -> list[dict]:
 
     def u_speaker(p):
       mu, mmu = spk.encode(p, ur.pano, ur.act, ur.mask, key, True)
-      return jnp.sum(train._sample_and_score(spk, p, mu, mmu, key, lu)[1])
+      return jnp.sum(spk.score(p, mu, mmu, train._sample(spk, p, mu, mmu, key, lu), key, True))
     add(f"unlabeled speaker encode + sampled decoding + scoring (B={Bu}, {lu - 1} steps)",
         u_speaker, (params["speaker"],))
     dec = jax.jit(lambda p: spk.sample(p, *spk.encode(p, ur.pano, ur.act, ur.mask, key, True),

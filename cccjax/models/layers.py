@@ -145,7 +145,7 @@ def sequence_keep_mask(key: jax.Array, shape: tuple[int, int, int], keep: float,
   `position`: the mask of one step t, shape (B, 1, d) at position t, equals the whole sequence's
   mask[:, t:t+1], and rows r.. of a batch are rows r.. of any larger batch's mask (speaker
   decoding and the teacher-forced scoring of its samples draw the same dropout)."""
-  b, t, d = shape
+  d = shape[-1]
   bits = _hash_bits(key, shape, start=(row, position, 0), strides=(MAX_POSITIONS * d, d, 1))
   return bits < _threshold(keep)
 

@@ -117,19 +117,20 @@ def banned_tokens(vocab: int, bos: int) -> jax.Array:
   return jnp.zeros((vocab,), bool).at[jnp.array([PAD, UNK, bos])].set(True)
 
 
+def _decoder_keys(rng: jax.Array, train: bool):
+  """The decoder's three dropout keys (word embedding, LSTM output, attended output; None when
+  not training) and its sampling key, from one rng. The dropout keys are the same at every
+  position (the masks are keyed by row and position, SpeakerModule._drop) and the same for
+  `teacher_force` and `decode` given one rng."""
+  keys = jax.random.split(rng, 4)
+  return (list(keys[:3]) if train else None), keys[3]
+
+
 def decoder_dropout_keys(rng: jax.Array | None, train: bool):
-  """The decoder's three dropout keys (word embedding, LSTM output, attended output), the same
-  at every position (the masks are keyed by row and position, SpeakerModule._drop), and the
-  same for `teacher_force` and `decode` given one rng; None: no dropout."""
-  if not train:
-    return None
-  if rng is None:
+  """The dropout keys of _decoder_keys, or None when not training."""
+  if train and rng is None:
     raise ValueError("train=True needs an rng for dropout")
-  return list(jax.random.split(rng, 4)[:3])
-
-
-def _sampling_key(rng: jax.Array) -> jax.Array:
-  return jax.random.split(rng, 4)[3]  # the fourth of decoder_dropout_keys' split
+  return _decoder_keys(rng, True)[0] if train else None
 
 
 def _safe_entropy(logp: jax.Array) -> jax.Array:
@@ -196,7 +197,7 @@ class Speaker:
         raise ValueError("sampling or train=True decoding needs an rng")
       rng = jax.random.key(0)  # unused: greedy, no dropout
     # Drawn once, outside the loop: the same keys at every position.
-    drop_keys, sample_key = decoder_dropout_keys(rng, train), _sampling_key(rng)
+    drop_keys, sample_key = _decoder_keys(rng, train)
 
     def body(carry, xs):  # xs: this step's sampling key and position
       key, t = xs
@@ -240,8 +241,8 @@ class Speaker:
     that its gradient is the sample's score-function gradient. Differentiating the decoding loop
     instead runs max_len small recurrent steps backwards; teacher forcing has the LSTM's input
     projections and the whole readout as a few large matmuls (README, Performance)."""
-    logp, _ = self.teacher_force(params, memory, mem_mask, jax.lax.stop_gradient(dec.tokens),
-                                 dec.tok_mask, rng, train, decoding_policy=True)
+    logp, _ = self.teacher_force(params, memory, mem_mask, dec.tokens, dec.tok_mask, rng, train,
+                                 decoding_policy=True)
     return jnp.where(dec.mask, logp, 0.0)
 
   def sample(self, params, memory, mem_mask, rng: jax.Array, max_len: int,
