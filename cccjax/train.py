@@ -110,6 +110,17 @@ def _cat(trees):
   return trees[0] if len(trees) == 1 else jax.tree.map(lambda *xs: jnp.concatenate(xs), *trees)
 
 
+def _cat_episodes(batches):
+  """Episode batches (`Episodes.take` dicts) stacked along the batch axis: paths padded with
+  their last node and instructions with PAD to the widest."""
+  if len(batches) == 1:
+    return batches[0]
+  P = max(b["path"].shape[1] for b in batches)
+  L = max(b["tokens"].shape[1] for b in batches)
+  edge = lambda x: jnp.pad(x, [(0, 0), (0, P - x.shape[1])], mode="edge")
+  return _cat([dict(b, path=edge(b["path"]), tokens=_pad_tokens(b["tokens"], L)) for b in batches])
+
+
 def _pad_tokens(x, length: int):
   return jnp.pad(x, [(0, 0), (0, length - x.shape[1])])
 
@@ -136,25 +147,29 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
   teacher_horizon = s.low_teacher_horizon if fol.low_level else None
   w = cfg.w_cycle
 
-  def env_terms(params, world, lab, scene, key, bl_f, bl_s, E):
+  def env_terms(params, world, lab, scene, key, bl_f, bl_s, E, unl=None, bl_u=None):
     """Task and cycle terms of E environments at once: `lab` is the batch repeated E times
     along its batch axis and `scene` (None: factual only) overrides each copy's views (the
     factual copy's scene rows are empty). Every model runs once on the folded batch; only the
     cheap per-episode losses are vmapped over the environments (`_by_env`). Values: (E,) per
-    term, (E, B) per-episode scores.
+    term, (E, B) per-episode scores; with `unl` (unlabeled paths, factual), also the terms of
+    Δ^{A'} on them (scalars; baseline `bl_u`).
 
     Folded rather than vmapped over E: the rollouts' early exit (a cond in each loop step)
     stays a cond, where under vmap its batched operands made every branch's gradients batched.
-    Calls that share a model are batched together too (speaker encodes and teacher forcing of
-    the ground-truth and the follower's routes; follower teacher forcing on X and on X̂).
+    Calls that share a model are batched together too: one speaker encode of the ground-truth,
+    the follower's and the unlabeled routes; one decode of the speaker's samples on the
+    ground-truth and the unlabeled routes; one teacher-forced speaker pass; one follower teacher
+    forcing on X, X̂ and the unlabeled samples. Each loop then runs once per step, not once per
+    term (a loop's steps cost per-op dispatch whatever its batch).
     """
     X, Xm = lab["tokens"], lab["tokens"] != PAD
     N = X.shape[0]  # E * B
+    Bu = 0 if unl is None else unl["tokens"].shape[0]
     k = lambda i: jax.random.fold_in(key, i)
     by_env = lambda x: _by_env(x, E)
-    out = {}
+    out, out_u = {}, {}
     route = rollout.route_of_batch(world, lab, scene)
-    th = teacher_horizon or route.mask.shape[1]
     routes = [route]
     if cfg.rl or method.cycle_x:
       ro_s = rollout.follow(fol, params["follower"], world, lab, X, Xm, k(3), "sample", s.horizon,
@@ -164,20 +179,25 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
         out.update(rl_metrics)
       if method.cycle_x:
         routes.append(rollout.rollout_route(world, lab, ro_s, s.route_len, scene))
+    n = len(routes) if not method.bt or method.cycle_x else 0  # BT's speaker is frozen: no NLL
+    if Bu:
+      routes.append(rollout.route_of_batch(world, unl))
     T = max(r.mask.shape[1] for r in routes)
     r = _cat([rollout.pad_route(r, T) for r in routes])
     mem_all, mm_all = spk.encode(params["speaker"], r.pano, r.act, r.mask, k(1), True)
-    mem, mem_mask = mem_all[:N], mm_all[:N]
     # One teacher-forced pass of the speaker scores every instruction it is trained on here: X on
-    # each route (NLL; Δ^X's scorer) and, for Δ^A, its own samples X̂ on the ground-truth routes,
-    # decoded (no gradient) with the dropout of their rows in that pass (Speaker.decode).
-    n = len(routes) if not method.bt or method.cycle_x else 0  # BT's speaker is frozen: no NLL
+    # each route (NLL; Δ^X's scorer) and its own samples (Δ^A's X̂ on the ground-truth routes,
+    # Δ^{A'}'s on the unlabeled ones), decoded (no gradient) in one batch with the dropout of
+    # their rows in that pass (Speaker.decode).
     tf = [(mem_all[:n * N], mm_all[:n * N], _cat([X] * n), _cat([Xm] * n))] if n else []
-    texts = [(X, Xm)]
-    if method.cycle_a:
-      dec = _sample(spk, params["speaker"], mem, mem_mask, k(2), decode_limit(X), n * N)
+    sampled = ([slice(0, N)] if method.cycle_a else []) + (
+        [slice(len(mem_all) - Bu, len(mem_all))] if Bu else [])
+    if sampled:
+      mem = _cat([mem_all[r] for r in sampled])
+      mem_mask = _cat([mm_all[r] for r in sampled])
+      limit = max(decode_limit(X), decode_limit(unl["tokens"]) if Bu else 0)
+      dec = _sample(spk, params["speaker"], mem, mem_mask, k(2), limit, n * N)
       tf.append((mem, mem_mask, dec.tokens, dec.tok_mask))
-      texts.append((dec.tokens, dec.tok_mask))
     if tf:
       L = max(t[2].shape[1] for t in tf)
       policy = jnp.arange(sum(t[2].shape[0] for t in tf)) >= n * N  # the samples' rows
@@ -193,22 +213,34 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
             bl_s)
         out.update(cyc_x_speaker=t.scorer.mean(-1), cyc_x_follower=t.sampler.mean(-1),
                    score_x=t.score)
-      if method.cycle_a:
+      if sampled:
         dec_logp = jnp.where(dec.mask, lp[n * N:, :dec.mask.shape[1]], 0.0)
+    # The follower's teacher forcing: X on the batch, then the samples on their own episodes.
+    texts = [(X, Xm)] + ([(dec.tokens, dec.tok_mask)] if sampled else [])
+    eps = [lab] * (2 if method.cycle_a else 1) + ([unl] if Bu else [])
+    scenes = None if scene is None else [scene] * (2 if method.cycle_a else 1) + (
+        [rollout.empty_scene(Bu, scene.nodes.shape[1], scene.visual.shape[-1])] if Bu else [])
     L = max(x.shape[1] for x, _ in texts)
     toks = _cat([_pad_tokens(x, L) for x, _ in texts])
     tmask = _cat([_pad_tokens(m, L) for _, m in texts])
-    n = len(texts)
-    ro_t = rollout.follow(fol, params["follower"], world, _cat([lab] * n), toks, tmask, k(0),
-                          "teacher", th, _cat([scene] * n))
+    th = teacher_horizon or max(b["path"].shape[1] for b in eps)
+    ro_t = rollout.follow(fol, params["follower"], world, _cat_episodes(eps), toks, tmask, k(0),
+                          "teacher", th, None if scenes is None else _cat(scenes))
     out["il"] = jax.vmap(losses.il_loss)(rollout.split_envs(rollout.batch_slice(ro_t, 0, N), E))
     if method.cycle_a:
       ro_a = rollout.batch_slice(ro_t, N, 2 * N)
       t = jax.vmap(functools.partial(losses.batched_cycle_term, follower_scores=True))(
-          by_env(ro_a.logp.T), by_env(ro_a.mask.T), by_env(dec_logp), by_env(dec.mask), bl_f)
+          by_env(ro_a.logp.T), by_env(ro_a.mask.T), by_env(dec_logp[:N]), by_env(dec.mask[:N]),
+          bl_f)
       out.update(cyc_a_follower=t.scorer.mean(-1), cyc_a_speaker=t.sampler.mean(-1),
                  score_a=t.score)
-    return out
+    if Bu:
+      rows = len(ro_t.last_value)
+      ro_u = rollout.batch_slice(ro_t, rows - Bu, rows)
+      t = losses.batched_cycle_term(ro_u.logp.T, ro_u.mask.T, dec_logp[-Bu:], dec.mask[-Bu:],
+                                    bl_u, True)
+      out_u = dict(cyc_u_follower=t.scorer.mean(), cyc_u_speaker=t.sampler.mean(), score_u=t.score)
+    return out, out_u
 
   def loss(params, world, baselines, lab, unl, key):
     k = lambda i: jax.random.fold_in(key, i)
@@ -245,8 +277,9 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
         creator_loss += cfg.w_adv * aux["creator_adv"]
         total += cfg.w_disc * aux["disc"]
       total += creator_loss
-    per_env = env_terms(params, world, _cat([lab] * E), scene, k(1), baselines["f"][:E],
-                        baselines["s"][:E], E)
+    per_env, aux_u = env_terms(params, world, _cat([lab] * E), scene, k(1), baselines["f"][:E],
+                               baselines["s"][:E], E, unl if method.cycle_u else None,
+                               baselines["u"])
     env_weight = jnp.array([1.0, cfg.w_cf_task][:E])
     cyc_weight = jnp.array([1.0, cfg.w_cf_task * float(method.cf_cycle)][:E]) * w
     task = (cfg.il_weight * per_env["il"] + per_env.get("nll", 0.0) + per_env.get("rl", 0.0))
@@ -262,38 +295,28 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
         if E > 1:
           aux[f"cf_{name}"] = v[1]
 
-    if method.cycle_u or method.bt:
+    if method.bt:
       Xu_route = rollout.route_of_batch(world, unl)
       Bu = unl["tokens"].shape[0]
-      if method.bt:
-        # A frozen speaker labels sampled paths under env dropout; the follower sees the same mask.
-        emask = _env_mask(k(20), Bu, F, cfg.env_dropout)
-        sp = jax.lax.stop_gradient(params["speaker"])
-        mu, mmu = spk.encode(sp, Xu_route.pano, Xu_route.act, Xu_route.mask, None, False, emask)
-        dec = spk.greedy(sp, mu, mmu, decode_limit(unl["tokens"]))
-        xa = jax.lax.stop_gradient(dec.tokens)
-        th = teacher_horizon or P
-        ro = rollout.follow(fol, params["follower"], world, unl, xa, dec.tok_mask, k(21),
-                            "teacher", th, env_mask=emask)
-        aux["il_aug"] = losses.il_loss(ro)
-        total += cfg.il_weight_aug * aux["il_aug"]
-        if cfg.rl:
-          ro_s = rollout.follow(fol, params["follower"], world, unl, xa, dec.tok_mask, k(22),
-                                "sample", s.horizon, env_mask=emask)
-          aux["rl_aug"], _ = losses.a2c_loss(ro_s)
-          total += aux["rl_aug"]
-      if method.cycle_u:
-        mu, mmu = spk.encode(params["speaker"], Xu_route.pano, Xu_route.act, Xu_route.mask,
-                             k(23), True)
-        dec = _sample(spk, params["speaker"], mu, mmu, k(24), decode_limit(unl["tokens"]))
-        dec_logp = spk.score(params["speaker"], mu, mmu, dec, k(24), train=True)
-        ro = rollout.follow(fol, params["follower"], world, unl, dec.tokens, dec.tok_mask, k(25),
-                            "teacher", teacher_horizon or P)
-        t = losses.batched_cycle_term(ro.logp.T, ro.mask.T, dec_logp, dec.mask,
-                                      baselines["u"], True)
-        aux.update(cyc_u_follower=t.scorer.mean(), cyc_u_speaker=t.sampler.mean(),
-                   score_u=t.score)
-        total += w * (aux["cyc_u_follower"] + aux["cyc_u_speaker"])
+      # A frozen speaker labels sampled paths under env dropout; the follower sees the same mask.
+      emask = _env_mask(k(20), Bu, F, cfg.env_dropout)
+      sp = jax.lax.stop_gradient(params["speaker"])
+      mu, mmu = spk.encode(sp, Xu_route.pano, Xu_route.act, Xu_route.mask, None, False, emask)
+      dec = spk.greedy(sp, mu, mmu, decode_limit(unl["tokens"]))
+      xa = jax.lax.stop_gradient(dec.tokens)
+      th = teacher_horizon or P
+      ro = rollout.follow(fol, params["follower"], world, unl, xa, dec.tok_mask, k(21),
+                          "teacher", th, env_mask=emask)
+      aux["il_aug"] = losses.il_loss(ro)
+      total += cfg.il_weight_aug * aux["il_aug"]
+      if cfg.rl:
+        ro_s = rollout.follow(fol, params["follower"], world, unl, xa, dec.tok_mask, k(22),
+                              "sample", s.horizon, env_mask=emask)
+        aux["rl_aug"], _ = losses.a2c_loss(ro_s)
+        total += aux["rl_aug"]
+    if method.cycle_u:  # computed with the labeled terms (env_terms)
+      aux.update(aux_u)
+      total += w * (aux["cyc_u_follower"] + aux["cyc_u_speaker"])
     aux["loss"] = total
     return total, aux
 
