@@ -55,7 +55,8 @@ def test_scan_rollout_equals_python_loop(setup, follower, mode):
   X = b["tokens"]
   run = lambda loop: rollout.follow(fol, params, world, b, X, X != PAD,
                                     jax.random.key(3), mode, 6, python_loop=loop)
-  scanned, looped = jax.jit(lambda: run(False))(), run(True)
+  # The loop traced too (unrolled): one compile, not one per eagerly dispatched op.
+  scanned, looped = jax.jit(lambda: run(False))(), jax.jit(lambda: run(True))()
   for x, y in zip(jax.tree.leaves(scanned), jax.tree.leaves(looped)):
     np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-5)
   assert scanned.logp.shape == (6, 4) and scanned.nodes.shape == (7, 4)
