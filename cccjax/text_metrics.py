@@ -35,13 +35,21 @@ def spice_available() -> bool:
 
 @functools.lru_cache(maxsize=1)
 def _meteor():
-  """One METEOR server per process: each start loads its Java paraphrase tables (about 10 s).
-  It keeps nothing between EVAL requests, so sharing it changes no score."""
+  """One METEOR server per process: each start loads its Java paraphrase tables (about 10 s,
+  in the background: the first score waits for them). It keeps nothing between EVAL requests,
+  so sharing it changes no score."""
   from pycocoevalcap.meteor.meteor import Meteor
   with contextlib.redirect_stdout(io.StringIO()):
     meteor = Meteor()
   atexit.register(_stop_meteor, meteor)
   return meteor
+
+
+def start_meteor() -> None:
+  """Starts the METEOR server now, when a Java runtime exists: its tables then load while the
+  caller compiles and trains, not when the first score is asked for (a run calls this first)."""
+  if shutil.which("java"):
+    _meteor()
 
 
 def _stop_meteor(meteor) -> None:

@@ -136,6 +136,8 @@ def main(argv=None) -> int:
   args = parse_args(argv)
   try:
     if args.run:
+      from cccjax import text_metrics
+      text_metrics.start_meteor()  # its tables load while the agents are rebuilt and compiled
       summary = evaluate_run(args)
       write_metrics(args.metrics_out, summary, extra=("speaker",))
       return 0

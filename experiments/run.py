@@ -341,6 +341,9 @@ def _train_holding(args, cfg, data, mesh, workdir, t_start) -> dict:
   from cccjax.models import param_count
 
   primary = parallel.is_primary()  # writes config.json, metrics.jsonl, plots and results
+  if primary:  # the final evaluation's METEOR server loads its tables while the run trains
+    from cccjax import text_metrics
+    text_metrics.start_meteor()
   # The test split is scored only where it has goals (the synthetic worlds; R2R's does not).
   splits = ("train", "val_seen", "val_unseen") + (
       ("test",) if os.path.exists(os.path.join(data["root"], "annotations", "R2R_test.json")) else ())
