@@ -395,11 +395,20 @@ def test_follower_and_speaker_learn_a_handful_of_episodes(setup, smoke_step):
 
 # --- every preset ---------------------------------------------------------------------------------
 
+# By default, steps whose programs together hold every computation of Table 1's nine: each
+# follower's ccc step (counterfactual scene, cycles) and bt step, whose labeled terms are its base
+# step's follower terms (factual, no scene: IL, and A2C where the follower has it), plus sf_base
+# for the speaker's NLL on factual routes, which no bt step trains and which reads no follower.
+# seq2seq_base and rcm_base add no computation of their own: they run with --all-presets.
+COVERING = {f"{f}_{m}" for f in ("seq2seq", "sf", "rcm") for m in ("bt", "ccc")} | {"sf_base"}
+
+
 @pytest.mark.parametrize("preset", [pytest.param(p, marks=SHARES_SF_CCC_STEP) if p == "sf_ccc"
                                     else p for p in sorted(config.PRESETS)])
 def test_one_train_step_of_every_preset(setup, preset, request, smoke_step):
-  if preset not in config.TABLE1 and not request.config.getoption("--all-presets"):
-    pytest.skip("ablation presets compile for about a minute each: run with --all-presets")
+  if preset not in COVERING and not request.config.getoption("--all-presets"):
+    pytest.skip("compiles for about a minute and adds no computation to the default presets'"
+                " steps: run with --all-presets")
   ds, world, unl = setup
   cfg, agents, step = smoke_step(preset)
   state = train.init_state(cfg, agents)
