@@ -151,9 +151,9 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
     """Task and cycle terms of E environments at once: `lab` is the batch repeated E times
     along its batch axis and `scene` (None: factual only) overrides each copy's views (the
     factual copy's scene rows are empty). Every model runs once on the folded batch; only the
-    cheap per-episode losses are vmapped over the environments (`_by_env`). Values: (E,) per
-    term, (E, B) per-episode scores; with `unl` (unlabeled paths, factual), also the terms of
-    Δ^{A'} on them (scalars; baseline `bl_u`).
+    cheap per-episode losses are vmapped over the environments (`_by_env`). Returns the terms,
+    (E,) each ((E, B) per-episode scores), and with `unl` (unlabeled paths, factual env) the
+    terms of Δ^{A'} on them (scalars, baseline `bl_u`; empty without).
 
     Folded rather than vmapped over E: the rollouts' early exit (a cond in each loop step)
     stays a cond, where under vmap its batched operands made every branch's gradients batched.
