@@ -79,6 +79,18 @@ def init_state(cfg: Config, agents: Agents, key: jax.Array | None = None,
   return jax.jit(_init_rest, static_argnums=0, out_shardings=replicated)(cfg, params, base_key)
 
 
+def state_template(cfg: Config, agents: Agents) -> TrainState:
+  """Zeros shaped, typed and placed as `init_state`'s result, without running (or compiling)
+  the initialisers: the target of a checkpoint restore (experiments.eval)."""
+  mesh = parallel.make_mesh()
+  key = jax.random.key(0, impl=cfg.prng_impl)
+  params = {a: jax.eval_shape(getattr(agents, a).init, key) for a in AGENTS}
+  abstract = jax.eval_shape(functools.partial(_init_rest, cfg), params, key).replace(key=None)
+  zeros = jax.jit(lambda: jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), abstract),
+                  out_shardings=parallel.replicated(mesh))()
+  return zeros.replace(key=parallel.replicate(mesh, key))
+
+
 def _init_agent(agent, key: jax.Array, sharding) -> Any:
   return jax.jit(_agent_init, static_argnums=0, out_shardings=sharding)(agent, key)
 

@@ -93,7 +93,7 @@ def restore_run(run: str, splits, which: str = "best", data_dir: str | None = No
     raise UsageError(f"features of dimension {ds.feature_dim}, but the run was trained with"
                      f" {record['feature_dim']} (--features {features})")
   agents = train.make_agents(cfg, len(ds.vocab), ds.feature_dim)
-  like = train.init_state(cfg, agents)
+  like = train.state_template(cfg, agents)  # shapes only: the checkpoint holds the values
   state = None
   for name in ((which, "latest") if which == "best" else ("latest",)):
     d = os.path.join(run, "ckpt_best" if name == "best" else "ckpt")
