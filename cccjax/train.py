@@ -229,8 +229,9 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
         dec_logp = jnp.where(dec.mask, lp[n * N:, :dec.mask.shape[1]], 0.0)
     # The follower's teacher forcing: X on the batch, then the samples on their own episodes.
     texts = [(X, Xm)] + ([(dec.tokens, dec.tok_mask)] if sampled else [])
-    eps = [lab] * (2 if method.cycle_a else 1) + ([unl] if Bu else [])
-    scenes = None if scene is None else [scene] * (2 if method.cycle_a else 1) + (
+    n_lab = 2 if method.cycle_a else 1  # copies of the labeled batch: X, then X̂
+    eps = [lab] * n_lab + ([unl] if Bu else [])
+    scenes = None if scene is None else [scene] * n_lab + (
         [rollout.empty_scene(Bu, scene.nodes.shape[1], scene.visual.shape[-1])] if Bu else [])
     L = max(x.shape[1] for x, _ in texts)
     toks = _cat([_pad_tokens(x, L) for x, _ in texts])
@@ -247,8 +248,7 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
       out.update(cyc_a_follower=t.scorer.mean(-1), cyc_a_speaker=t.sampler.mean(-1),
                  score_a=t.score)
     if Bu:
-      rows = len(ro_t.last_value)
-      ro_u = rollout.batch_slice(ro_t, rows - Bu, rows)
+      ro_u = rollout.batch_slice(ro_t, n_lab * N, n_lab * N + Bu)
       t = losses.batched_cycle_term(ro_u.logp.T, ro_u.mask.T, dec_logp[-Bu:], dec.mask[-Bu:],
                                     bl_u, True)
       out_u = dict(cyc_u_follower=t.scorer.mean(), cyc_u_speaker=t.sampler.mean(), score_u=t.score)

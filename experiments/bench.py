@@ -762,7 +762,7 @@ def profile_pieces(s: dict, repeats: int) -> list[dict]:
     return losses.il_loss(ro)
   add(f"[E] follower teacher-forced rollout (B={nt * B}, {horizon} steps, L={toks.shape[1]})",
       lambda p, sc_: per_env(teacher)(p, sc_, keys).sum(), (params["follower"], scenes))
-  if method.cycle_u:
+  if method.cycle_u:  # alone here; make_loss runs these rows inside the [E] passes above
     Bu = unl["tokens"].shape[0]
     add(f"unlabeled route (B={Bu})", lambda w: _scalar(rollout.route_of_batch(w, unl)), (world,),
         ())
