@@ -3,17 +3,27 @@
 Saves are synchronous and atomic (orbax writes a temporary directory and renames it), so a
 killed run leaves either the previous or the new checkpoint, never half of one. A checkpoint
 that still fails to restore is skipped with a warning for the one before it.
+
+The state is stored packed: one flat array per dtype, and a manifest (every leaf's path, dtype
+and shape, in order). orbax's cost is per array (about 3 ms each on CPU: 1.7 s for sf_ccc's 563
+leaves, 0.04 s packed); the manifest is checked against the restore target's leaves, so a
+checkpoint of another model is refused by name instead of being sliced into wrong shapes.
+`load_tree` reads one back as a nested dict without a target.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import warnings
 
 import jax
+import numpy as np
 import orbax.checkpoint as ocp
 
 from cccjax.train import TrainState
+
+_MANIFEST = "manifest"  # present in packed checkpoints; format 1 stored one array per leaf
 
 
 def _to_tree(state: TrainState) -> dict:
@@ -22,20 +32,74 @@ def _to_tree(state: TrainState) -> dict:
               baselines=state.baselines, key=jax.random.key_data(state.key))
 
 
-def _drop_empty(tree: dict) -> dict:
-  # orbax refuses zero-size arrays (the creator's visual weights when there are no visual
-  # features); they hold no data, so they are left out and taken from the template on restore.
-  return jax.tree.map(lambda x: None if x.size == 0 else x, tree)
-
-
-def _fill_empty(tree: dict, like: dict) -> dict:
-  return jax.tree.map(lambda x, y: y if x is None else x, tree, like, is_leaf=lambda x: x is None)
-
-
 def _from_tree(tree: dict, like: TrainState) -> TrainState:
   impl = jax.random.key_impl(like.key)
   return TrainState(step=tree["step"], params=tree["params"], opt_state=tree["opt_state"],
                     baselines=tree["baselines"], key=jax.random.wrap_key_data(tree["key"], impl=impl))
+
+
+def _host(x) -> np.ndarray:
+  # A replicated array's local replica (every process holds all of it).
+  return np.asarray(x.addressable_data(0) if isinstance(x, jax.Array) else x)
+
+
+def _key_name(k) -> str | int:
+  # DictKey .key, GetAttrKey .name (optax's namedtuples), SequenceKey .idx
+  for attr in ("key", "name", "idx"):
+    if hasattr(k, attr):
+      return getattr(k, attr)
+  return str(k)
+
+
+def _manifest(tree) -> list:
+  """[[path, dtype, shape], ...] of every leaf in flattening order; a path is a list of names."""
+  return [[[_key_name(k) for k in p], np.dtype(x.dtype).name, list(np.shape(x))]
+          for p, x in jax.tree_util.tree_flatten_with_path(tree)[0]]
+
+
+def pack(tree) -> dict:
+  """A pytree of arrays -> {"arrays": {dtype: flat array}, "manifest": JSON bytes as uint8}.
+  Zero-size leaves are listed in the manifest only (orbax refuses zero-size arrays)."""
+  groups: dict[str, list[np.ndarray]] = {}
+  for x in jax.tree.leaves(tree):
+    x = _host(x)
+    groups.setdefault(x.dtype.name, []).append(x.ravel())
+  arrays = {dt: np.concatenate(xs) for dt, xs in groups.items()}
+  manifest = json.dumps(_manifest(tree)).encode()
+  return dict(arrays={dt: a for dt, a in arrays.items() if a.size},
+              manifest=np.frombuffer(manifest, np.uint8))
+
+
+def unpack(packed: dict) -> tuple[list, list[np.ndarray]]:
+  """-> (manifest, leaf values in manifest order)."""
+  manifest = json.loads(bytes(np.asarray(packed[_MANIFEST])).decode())
+  offset: dict[str, int] = {}
+  leaves = []
+  for _, dt, shape in manifest:
+    size = int(np.prod(shape))
+    start = offset.get(dt, 0)
+    flat = packed["arrays"][dt][start:start + size] if size else np.zeros(0, dt)
+    leaves.append(flat.reshape(shape))
+    offset[dt] = start + size
+  return manifest, leaves
+
+
+def _check_manifest(directory: str, step: int, saved: list, expected: list) -> None:
+  if saved == expected:
+    return
+  name = lambda m: "/".join(map(str, m[0]))
+  names = {name(m): m for m in saved}
+  for m in expected:
+    if name(m) not in names:
+      why = f"it has no leaf {name(m)}"
+      break
+    if names[name(m)] != m:
+      got = names[name(m)]
+      why = f"leaf {name(m)} is {got[1]}{got[2]}, expected {m[1]}{m[2]}"
+      break
+  else:
+    why = f"it holds {len(saved)} leaves, expected {len(expected)}"
+  raise ValueError(f"{directory}: checkpoint {step} is not of this model ({why})")
 
 
 class Checkpoints:
@@ -43,25 +107,69 @@ class Checkpoints:
     self.directory = os.path.abspath(directory)
     self.manager = ocp.CheckpointManager(
         self.directory, options=ocp.CheckpointManagerOptions(
-            max_to_keep=max_to_keep, create=True, enable_async_checkpointing=False))
+            max_to_keep=max_to_keep, create=True, enable_async_checkpointing=False),
+        item_handlers=ocp.StandardCheckpointHandler())  # known before a save: item_metadata
 
   def steps(self) -> list[int]:
     return sorted(self.manager.all_steps())
 
   def save(self, state: TrainState, step: int | None = None) -> None:
     step = int(state.step) if step is None else step
-    self.manager.save(step, args=ocp.args.StandardSave(_drop_empty(_to_tree(state))), force=True)
+    self.manager.save(step, args=ocp.args.StandardSave(pack(_to_tree(state))), force=True)
     self.manager.wait_until_finished()
 
+  def _metadata(self, step: int) -> dict:
+    meta = self.manager.item_metadata(step)
+    return dict(getattr(meta, "tree", meta))
+
+  def _read(self, step: int, meta: dict) -> dict:
+    """A packed checkpoint ({"arrays", "manifest"}) as numpy."""
+    abstract = jax.tree.map(lambda m: np.zeros(m.shape, m.dtype), meta)
+    return self.manager.restore(step, args=ocp.args.StandardRestore(abstract))
+
+  def _read_format1(self, step: int, template: dict) -> list:
+    """Format 1's leaves (one array each; zero-size ones were left out), in template order."""
+    empty = lambda x: x.size == 0
+    abstract = jax.tree.map(lambda x: None if empty(x) else ocp.utils.to_shape_dtype_struct(x),
+                            template)
+    tree = self.manager.restore(step, args=ocp.args.StandardRestore(abstract))
+    return [np.zeros(t.shape, t.dtype) if x is None else _host(x) for t, x in zip(
+        jax.tree.leaves(template), jax.tree.leaves(tree, is_leaf=lambda x: x is None))]
+
+  def load_tree(self, step: int | None = None) -> dict:
+    """A checkpoint (default: the newest) as a nested dict of numpy arrays, without a target:
+    {"step", "params", "opt_state", "baselines", "key"} (the key as raw key data)."""
+    step = self.steps()[-1] if step is None else step
+    meta = self._metadata(step)
+    if _MANIFEST not in meta:
+      raise ValueError(f"{self.directory}: checkpoint {step} predates packed checkpoints;"
+                       " restore it with a target (Checkpoints.restore)")
+    manifest, leaves = unpack(self._read(step, meta))
+    out: dict = {}
+    for (path, _, _), x in zip(manifest, leaves):
+      node = out
+      for k in path[:-1]:
+        node = node.setdefault(k, {})
+      node[path[-1]] = x
+    return out
+
   def restore(self, like: TrainState, step: int | None = None) -> TrainState | None:
-    """The newest restorable checkpoint (or `step`), shaped like `like`; None if there is none."""
+    """The newest restorable checkpoint (or `step`), shaped and placed like `like`; None if
+    there is none."""
     template = _to_tree(like)
-    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _drop_empty(template))
     candidates = [step] if step is not None else self.steps()[::-1]
     for s in candidates:
       try:
-        tree = self.manager.restore(s, args=ocp.args.StandardRestore(abstract))
-        return _from_tree(_fill_empty(tree, template), like)
+        meta = self._metadata(s)
+        if _MANIFEST in meta:
+          manifest, leaves = unpack(self._read(s, meta))
+          _check_manifest(self.directory, s, manifest, _manifest(template))
+        else:
+          leaves = self._read_format1(s, template)
+        flat, treedef = jax.tree.flatten(template)
+        placed = [jax.make_array_from_process_local_data(t.sharding, np.asarray(v, t.dtype),
+                                                         t.shape) for t, v in zip(flat, leaves)]
+        return _from_tree(jax.tree.unflatten(treedef, placed), like)
       except Exception as err:  # noqa: BLE001 - any unreadable checkpoint falls back
         warnings.warn(f"{self.directory}: checkpoint {s} could not be restored ({type(err).__name__}:"
                       f" {err}); falling back to the previous one")
@@ -69,3 +177,4 @@ class Checkpoints:
 
   def close(self) -> None:
     self.manager.close()
+

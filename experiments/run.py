@@ -30,7 +30,7 @@ from experiments.cli import DEFAULT_CACHE, UsageError, int_at_least
 
 RESULT_KEYS = ("sr", "spl", "ne", "osr", "tl", "ndtw")
 TEXT_KEYS = ("bleu1", "bleu4", "cider", "meteor", "rouge_l", "spice")
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: packed checkpoints (cccjax/checkpoint.py; format 1 ones still restore)
 
 
 def parse_args(argv):

@@ -87,7 +87,8 @@ def _sharded_main(world_dir, cache_dir, out_dir):
   info = dict(process_rows=list(parallel.process_rows(mesh, 8).indices(8)),
               shards={str(s.device.id): np.asarray(s.data)[:, 0].tolist()
                       for s in batch.addressable_shards})
-  cfg = config.make_config("sf_base", "smoke")
+  # The refusal below reads the step the comparison then runs (one trace, one init compile).
+  cfg = config.make_config(PRESETS[0], "smoke")
   agents = train.make_agents(cfg, len(ds.vocab), ds.feature_dim)
   step = train.make_train_step(cfg, agents, mesh=mesh)
   _, u = _batches(ds, unl, cfg, 0)
@@ -101,7 +102,9 @@ def _sharded_main(world_dir, cache_dir, out_dir):
   with open(os.path.join(out_dir, "info.json"), "w") as f:
     json.dump(info, f)
   for preset in PRESETS:
-    np.savez(os.path.join(out_dir, f"{preset}.npz"), **train_steps(preset, ds, world, unl, mesh))
+    built = (cfg, agents, step) if preset == PRESETS[0] else None
+    np.savez(os.path.join(out_dir, f"{preset}.npz"),
+             **train_steps(preset, ds, world, unl, mesh, built))
 
 
 def _run(cmd, env=None, **kw):

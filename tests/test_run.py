@@ -109,7 +109,7 @@ def test_resume_after_sigkill_is_bitwise_identical(uninterrupted, tiny_world_dir
   from cccjax.data import dataset
   ds = dataset.load_dataset(tiny_world_dir, splits=["train"])
   cfg = config.make_config("sf_ccc", "smoke", steps=STEPS)
-  like = train.init_state(cfg, train.make_agents(cfg, len(ds.vocab), ds.feature_dim))
+  like = train.state_template(cfg, train.make_agents(cfg, len(ds.vocab), ds.feature_dim))
   a = checkpoint.Checkpoints(str(ref / "ckpt")).restore(like)
   b = checkpoint.Checkpoints(str(workdir / "ckpt")).restore(like)
   assert int(a.step) == int(b.step) == STEPS
@@ -327,7 +327,7 @@ def test_non_finite_loss_stops_with_the_last_checkpoint_intact(tiny_world_dir, t
   from cccjax.data import dataset
   ds = dataset.load_dataset(tiny_world_dir, splits=["train"])
   cfg = config.make_config("sf_base", "smoke", steps=STEPS, lr=1e30)
-  like = train.init_state(cfg, train.make_agents(cfg, len(ds.vocab), ds.feature_dim))
+  like = train.state_template(cfg, train.make_agents(cfg, len(ds.vocab), ds.feature_dim))
   saved = checkpoint.Checkpoints(str(tmp_path / "w" / "ckpt"))
   assert saved.steps(), "no checkpoint was written before the failure"
   good = saved.restore(like)

@@ -70,18 +70,14 @@ def candidate_order(heading: np.ndarray, elevation: np.ndarray) -> list[int]:
   scan columns c = 0..11, and within a column add the newly visible neighbours by their angular
   distance to that view's centre (heading c*30 deg, elevation -30 deg).
   """
-  order: list[int] = []
-  seen = set()
-  for c in range(NUM_HEADINGS):
-    rel_h = _wrap(heading - c * VIEW_STEP)
-    rel_e = elevation + VIEW_STEP
-    visible = np.cos(rel_h) >= math.cos(HALF_HFOV) - 1e-12
-    ang = np.sqrt(rel_h ** 2 + rel_e ** 2)
-    for j in sorted(np.flatnonzero(visible), key=lambda j: (ang[j], j)):
-      if j not in seen:
-        seen.add(j)
-        order.append(int(j))
-  return order
+  # Each neighbour sorts by the first column that sees it, then by its distance there, then
+  # by index: the column-by-column scan in one lexsort.
+  rel_h = _wrap(heading[None, :] - VIEW_STEP * np.arange(NUM_HEADINGS)[:, None])  # (12, k)
+  visible = np.cos(rel_h) >= math.cos(HALF_HFOV) - 1e-12
+  ang = np.sqrt(rel_h ** 2 + (elevation + VIEW_STEP)[None, :] ** 2)
+  js = np.flatnonzero(visible.any(0))
+  first = visible.argmax(0)[js]
+  return js[np.lexsort((js, ang[first, js], first))].tolist()
 
 
 def _fail(path, record, field, why):
