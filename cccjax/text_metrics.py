@@ -22,6 +22,7 @@ from cccjax.data.vocab import split_sentence
 KEYS = ("bleu1", "bleu2", "bleu3", "bleu4", "cider", "meteor", "rouge_l", "spice")
 
 
+@functools.lru_cache(maxsize=1 << 16)  # a split's references are scored for every speaker
 def _prep(text: str) -> str:
   return " ".join(split_sentence(text)) or "<empty>"
 

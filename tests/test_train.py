@@ -396,11 +396,13 @@ def test_follower_and_speaker_learn_a_handful_of_episodes(setup, smoke_step):
 # --- every preset ---------------------------------------------------------------------------------
 
 # By default, steps whose programs together hold every computation of Table 1's nine: each
-# follower's ccc step (counterfactual scene, cycles) and bt step, whose labeled terms are its base
-# step's follower terms (factual, no scene: IL, and A2C where the follower has it), plus sf_base
-# for the speaker's NLL on factual routes, which no bt step trains and which reads no follower.
-# seq2seq_base and rcm_base add no computation of their own: they run with --all-presets.
-COVERING = {f"{f}_{m}" for f in ("seq2seq", "sf", "rcm") for m in ("bt", "ccc")} | {"sf_base"}
+# follower's ccc step (counterfactual scene, cycles), the seq2seq and rcm bt steps, whose labeled
+# terms are their base steps' follower terms (factual, no scene: IL, and A2C where the follower
+# has it) and whose unlabeled terms are BT's (a frozen speaker's labels, IL on them), plus sf_base
+# for the speaker's NLL on factual routes, which no bt step trains, and the sf follower's
+# factual IL. seq2seq_base, rcm_base and sf_bt add no computation of their own (sf_bt: the BT
+# terms above, read by the sf follower of sf_base): they run with --all-presets.
+COVERING = {f"{f}_ccc" for f in ("seq2seq", "sf", "rcm")} | {"seq2seq_bt", "rcm_bt", "sf_base"}
 
 
 @pytest.mark.parametrize("preset", [pytest.param(p, marks=SHARES_SF_CCC_STEP) if p == "sf_ccc"
