@@ -1,4 +1,5 @@
 """Speaker metrics through pycocoevalcap: BLEU-1..4, CIDEr, METEOR, ROUGE-L (SPICE when possible).
+ROUGE-L keeps pycocoevalcap's formula with a bit-parallel LCS (`lcs_length`), the same scores.
 
 Sentences are tokenised with the reference tokenizer and space-joined (as the CCC group's later
 code does), without the PTB tokenizer. METEOR needs a Java runtime; SPICE needs Stanford CoreNLP
@@ -59,12 +60,46 @@ def _stop_meteor(meteor) -> None:
   meteor.meteor_p.wait()
 
 
+def lcs_length(a: Sequence[str], b: Sequence[str]) -> int:
+  """Length of the longest common subsequence of two token lists, bit-parallel (Allison-Dix /
+  Crochemore et al.): one big-integer update per token of `b` instead of a Python loop over
+  len(a) x len(b) cells. Equal to pycocoevalcap's `my_lcs` (tests/test_text_metrics.py)."""
+  match: dict[str, int] = {}
+  for i, t in enumerate(a):
+    match[t] = match.get(t, 0) | (1 << i)
+  full = (1 << len(a)) - 1
+  v = full  # zero bits: positions of `a` matched so far
+  for t in b:
+    u = v & match.get(t, 0)
+    v = ((v + u) | (v - u)) & full
+  return len(a) - v.bit_count()
+
+
+def _rouge():
+  from pycocoevalcap.rouge.rouge import Rouge
+
+  class FastRouge(Rouge):
+    """pycocoevalcap's ROUGE-L (beta 1.2, best precision and recall over the references), with
+    `lcs_length` for its quadratic pure-Python LCS: 10 s of a real-split evaluation before."""
+
+    def calc_score(self, candidate, refs):
+      assert len(candidate) == 1 and len(refs) > 0
+      token_c = candidate[0].split(" ")
+      lcs = [(lcs_length(r.split(" "), token_c), len(r.split(" "))) for r in refs]
+      prec = max(n / float(len(token_c)) for n, _ in lcs)
+      rec = max(n / float(m) for n, m in lcs)
+      if prec != 0 and rec != 0:
+        return ((1 + self.beta ** 2) * prec * rec) / float(rec + self.beta ** 2 * prec)
+      return 0.0
+
+  return FastRouge()
+
+
 def caption_metrics(references: Mapping[str, Sequence[str]],
                     hypotheses: Mapping[str, str]) -> dict[str, float | None]:
   """Corpus-level scores; references: id -> human instructions, hypotheses: id -> generated."""
   from pycocoevalcap.bleu.bleu import Bleu
   from pycocoevalcap.cider.cider import Cider
-  from pycocoevalcap.rouge.rouge import Rouge
   ids = sorted(hypotheses)
   missing = [i for i in ids if i not in references]
   if missing:
@@ -76,7 +111,7 @@ def caption_metrics(references: Mapping[str, Sequence[str]],
     bleu, _ = Bleu(4).compute_score(gts, res)
     out.update({f"bleu{n + 1}": float(b) for n, b in enumerate(bleu)})
     out["cider"] = float(Cider().compute_score(gts, res)[0])
-    out["rouge_l"] = float(Rouge().compute_score(gts, res)[0])
+    out["rouge_l"] = float(_rouge().compute_score(gts, res)[0])
     if shutil.which("java"):
       out["meteor"] = float(_meteor().compute_score(gts, res)[0])
     else:

@@ -1,7 +1,9 @@
-"""Speaker metrics: pycocoevalcap's BLEU against an independent corpus BLEU written here."""
+"""Speaker metrics: pycocoevalcap's BLEU against an independent corpus BLEU written here; the
+bit-parallel ROUGE-L against pycocoevalcap's own."""
 
 import collections
 import math
+import random
 
 import pytest
 
@@ -59,3 +61,19 @@ def test_perfect_and_unrelated_hypotheses():
   assert perfect["bleu4"] == pytest.approx(1.0, abs=1e-6)
   unrelated = text_metrics.caption_metrics(REFS, {k: "zebra" for k in REFS})
   assert unrelated["bleu1"] < 0.01 and unrelated["cider"] < 0.01
+
+
+def test_rouge_l_equals_pycocoevalcaps():
+  from pycocoevalcap.rouge.rouge import Rouge, my_lcs
+  rng = random.Random(0)
+  for _ in range(3000):  # small vocabularies: many repeats and ties
+    vocab = range(rng.randint(1, 5))
+    a, b = ([str(rng.choice(vocab)) for _ in range(rng.randint(0, 30))] for _ in range(2))
+    assert text_metrics.lcs_length(a, b) == my_lcs(a, b), (a, b)
+  hyps = {k: h for k, h in HYPS.items()}
+  hyps["4"], refs = "stop", {**REFS, "4": ["go .", "stop here ."]}
+  for res in (hyps, {k: "zebra" for k in refs}, {k: v[-1] for k, v in refs.items()}):
+    gts = {k: list(v) for k, v in refs.items()}
+    res = {k: [v] for k, v in res.items()}
+    ours, theirs = text_metrics._rouge().compute_score(gts, res), Rouge().compute_score(gts, res)
+    assert ours[0] == theirs[0] and list(ours[1]) == list(theirs[1])
