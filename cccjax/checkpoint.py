@@ -65,7 +65,7 @@ def pack(tree) -> dict:
     x = _host(x)
     groups.setdefault(x.dtype.name, []).append(x.ravel())
   arrays = {dt: np.concatenate(xs) for dt, xs in groups.items()}
-  manifest = json.dumps(_manifest(tree)).encode()
+  manifest = json.dumps(_manifest(tree)).encode()  # paths need a second (cheap) flatten
   return dict(arrays={dt: a for dt, a in arrays.items() if a.size},
               manifest=np.frombuffer(manifest, np.uint8))
 
@@ -139,7 +139,10 @@ class Checkpoints:
   def load_tree(self, step: int | None = None) -> dict:
     """A checkpoint (default: the newest) as a nested dict of numpy arrays, without a target:
     {"step", "params", "opt_state", "baselines", "key"} (the key as raw key data)."""
-    step = self.steps()[-1] if step is None else step
+    if step is None:
+      if not self.steps():
+        raise ValueError(f"{self.directory}: no checkpoint")
+      step = self.steps()[-1]
     meta = self._metadata(step)
     if _MANIFEST not in meta:
       raise ValueError(f"{self.directory}: checkpoint {step} predates packed checkpoints;"
@@ -177,4 +180,3 @@ class Checkpoints:
 
   def close(self) -> None:
     self.manager.close()
-

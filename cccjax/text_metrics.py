@@ -75,6 +75,7 @@ def lcs_length(a: Sequence[str], b: Sequence[str]) -> int:
   return len(a) - v.bit_count()
 
 
+@functools.lru_cache(maxsize=1)  # stateless (beta only): one instance, one class
 def _rouge():
   from pycocoevalcap.rouge.rouge import Rouge
 
@@ -85,9 +86,10 @@ def _rouge():
     def calc_score(self, candidate, refs):
       assert len(candidate) == 1 and len(refs) > 0
       token_c = candidate[0].split(" ")
-      lcs = [(lcs_length(r.split(" "), token_c), len(r.split(" "))) for r in refs]
-      prec = max(n / float(len(token_c)) for n, _ in lcs)
-      rec = max(n / float(m) for n, m in lcs)
+      token_r = [r.split(" ") for r in refs]
+      lcs = [lcs_length(t, token_c) for t in token_r]
+      prec = max(n / float(len(token_c)) for n in lcs)
+      rec = max(n / float(len(t)) for n, t in zip(lcs, token_r))
       if prec != 0 and rec != 0:
         return ((1 + self.beta ** 2) * prec * rec) / float(rec + self.beta ** 2 * prec)
       return 0.0

@@ -78,6 +78,8 @@ def test_a_format_1_checkpoint_restores(tmp_path):
     np.testing.assert_array_equal(x, y)
   with pytest.raises(ValueError, match="predates packed checkpoints"):
     checkpoint.Checkpoints(str(tmp_path)).load_tree()
+  with pytest.raises(ValueError, match="no checkpoint"):
+    checkpoint.Checkpoints(str(tmp_path / "none")).load_tree()
 
 
 def test_pack_unpack_keeps_order_across_dtypes():

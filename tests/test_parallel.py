@@ -87,7 +87,7 @@ def _sharded_main(world_dir, cache_dir, out_dir):
   info = dict(process_rows=list(parallel.process_rows(mesh, 8).indices(8)),
               shards={str(s.device.id): np.asarray(s.data)[:, 0].tolist()
                       for s in batch.addressable_shards})
-  # The refusal below reads the step the comparison then runs (one trace, one init compile).
+  # The refusal below (before any tracing) uses the step the comparison then runs: one preset.
   cfg = config.make_config(PRESETS[0], "smoke")
   agents = train.make_agents(cfg, len(ds.vocab), ds.feature_dim)
   step = train.make_train_step(cfg, agents, mesh=mesh)
