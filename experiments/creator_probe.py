@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from cccjax import xla
 from experiments.eval import DEFAULT_CACHE, UsageError, restore_run
 
 BATCH_STREAM = 7  # batch draws of their own, apart from the training streams 0 and 1
@@ -81,7 +82,7 @@ def make_pushes(cfg, agents, world, route_len: int, batch_size: int):
     (g,) = jax.vmap(vjp)(jnp.eye(len(names) + 1))
     return out[:-1], -g
 
-  return names_for, jax.jit(fn, static_argnames="names")
+  return names_for, jax.jit(fn, static_argnames="names", compiler_options=xla.compiler_options())
 
 
 def probe(run: str, batches: int = 4, which: str = "latest", cache_dir: str = DEFAULT_CACHE

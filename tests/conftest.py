@@ -10,6 +10,10 @@ import pytest
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 R2R_DIR = os.path.join(os.path.dirname(REPO), "shared", "data", "r2r")
+# Compiler options for a program compiled for one test that checks logic, not speed, and is
+# compared with no other program bit for bit: LLVM at -O0 takes about 30% less compile CPU on a
+# train step (which then runs ~4x slower, unfelt over one or two steps). `from conftest import`.
+FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 
 
 def _need_r2r():

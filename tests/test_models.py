@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import FAST_COMPILE  # tiny graphs: XLA:CPU's optimisation time is wasted on them
 
 from cccjax.constants import ANGLE_FEAT_DIM, EOS, NUM_LOW_ACTIONS, NUM_VIEWS, PAD, UNK
 from cccjax.models import (LowObs, PanoObs, make_creator, make_discriminator, make_follower,
@@ -19,8 +20,6 @@ VOCAB = 12
 BOS = VOCAB - 1
 CFG = model_config("smoke", VOCAB)
 B, K1 = 3, 4  # batch, candidate slots (3 neighbours + STOP)
-# Tiny graphs: XLA CPU optimisation time is wasted on them.
-FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
 
 
 def rand(seed, shape):

@@ -15,6 +15,7 @@ import sys
 import jax
 import numpy as np
 import pytest
+from conftest import FAST_COMPILE
 
 from cccjax import config, parallel, sim, train
 from cccjax.data import dataset, r2r
@@ -53,10 +54,11 @@ def _flat(prefix, tree):
   return {prefix + jax.tree_util.keystr(p): np.asarray(x) for p, x in leaves}
 
 
-def train_steps(preset, ds, world, unl, mesh, built=None) -> dict:
+def train_steps(preset, ds, world, unl, mesh, built=None, compiler_options=None) -> dict:
   """STEPS train steps over `mesh` from the preset's initial state: metrics of every step, and
   the final parameters, optimizer state and baselines, as flat name -> array. `built`: the
-  preset's (cfg, agents, step) over `mesh`, where the caller has them."""
+  preset's (cfg, agents, step) over `mesh`, where the caller has them; `compiler_options`: the
+  step compiled with these instead of its own."""
   if built is None:
     cfg = config.make_config(preset, "smoke")
     agents = train.make_agents(cfg, len(ds.vocab), ds.feature_dim)
@@ -67,6 +69,9 @@ def train_steps(preset, ds, world, unl, mesh, built=None) -> dict:
   out = {}
   for i in range(STEPS):
     lab, u = _batches(ds, unl, cfg, i)
+    if i == 0 and compiler_options is not None:
+      step = step.lower(world, state, parallel.shard_batch(mesh, lab),
+                        parallel.shard_batch(mesh, u)).compile(compiler_options)
     state, m = step(world, state, parallel.shard_batch(mesh, lab), parallel.shard_batch(mesh, u))
     out.update(_flat(f"metrics{i}", m))
   out.update(_flat("params", state.params))
@@ -103,8 +108,10 @@ def _sharded_main(world_dir, cache_dir, out_dir):
     json.dump(info, f)
   for preset in PRESETS:
     built = (cfg, agents, step) if preset == PRESETS[0] else None
+    # Compared within a tolerance, not bitwise: LLVM -O0 compiles it faster (its largest
+    # difference from the one-device step was 1/8 of the tolerance, 1/28 at the step's own -O1).
     np.savez(os.path.join(out_dir, f"{preset}.npz"),
-             **train_steps(preset, ds, world, unl, mesh, built))
+             **train_steps(preset, ds, world, unl, mesh, built, FAST_COMPILE))
 
 
 def _run(cmd, env=None, **kw):
@@ -154,8 +161,9 @@ def test_batches_split_in_order_over_the_devices(sharded_and_reference):
 def test_sharded_step_equals_one_device_step(sharded_and_reference, preset):
   """Same state, batches and keys: the random draws do not depend on the partitioning (the RBG
   bits of a batch-sharded draw are those of the unsharded one), so the two differ only in the
-  order of float32 sums (the gradient all-reduce adds partial sums): about 1e-6 relative, and
-  up to about 1e-4 for small gradient elements, which are sums of many cancelling terms.
+  order of float32 sums (the gradient all-reduce adds partial sums) and in the rounding of the
+  2-device step's -O0 code: about 1e-6 relative, and up to about 1e-4 for small gradient
+  elements, which are sums of many cancelling terms.
 
   Raw parameters are not compared: the exact gradient of a bias ahead of a softmax is zero,
   and Adam/RMSprop turn its rounding noise (~1e-9) into steps of about the learning rate that

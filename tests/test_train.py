@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import FAST_COMPILE
 
 from cccjax import config, losses, parallel, rollout, sim, train
 from cccjax.constants import EOS, PAD
@@ -56,7 +57,8 @@ def test_scan_rollout_equals_python_loop(setup, follower, mode):
   run = lambda loop: rollout.follow(fol, params, world, b, X, X != PAD,
                                     jax.random.key(3), mode, 6, python_loop=loop)
   # The loop traced too (unrolled): one compile, not one per eagerly dispatched op.
-  scanned, looped = jax.jit(lambda: run(False))(), jax.jit(lambda: run(True))()
+  fast = lambda f: jax.jit(f, compiler_options=FAST_COMPILE)()  # compared to 1e-5, not bitwise
+  scanned, looped = fast(lambda: run(False)), fast(lambda: run(True))
   for x, y in zip(jax.tree.leaves(scanned), jax.tree.leaves(looped)):
     np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-5)
   assert scanned.logp.shape == (6, 4) and scanned.nodes.shape == (7, 4)
@@ -164,7 +166,7 @@ def test_follower_cycle_gradients_are_on_the_scale_of_il(setup):
     x = losses.batched_cycle_term(spk_logp, spk_mask, ro.logp.T, ro.mask.T, -1.0, False)
     return losses.il_loss(ro), a.scorer.mean(), x.sampler.mean()
 
-  il, scorer, sampler = jax.jit(jax.jacrev(terms))(params)
+  il, scorer, sampler = jax.jit(jax.jacrev(terms), compiler_options=FAST_COMPILE)(params)
   assert max(float(np.abs(np.asarray(g)).max()) for g in jax.tree.leaves(il)) > 0
   for g in (scorer, sampler):
     for x, y in zip(jax.tree.leaves(g), jax.tree.leaves(il), strict=True):
@@ -303,7 +305,6 @@ def term_grads(setup):
     _, aux = loss(params, world, state.baselines, lab, u, jax.random.key(1))
     return sum(weights[n] * aux[n] for n in weights), aux["loss"]
 
-  @jax.jit
   def grads(weights):
     (total, full), g = jax.value_and_grad(weighted, has_aux=True)(state.params, weights)
     peak = {a: jnp.max(jnp.stack([jnp.abs(x).max() for x in jax.tree.leaves(g[a]) if x.size]))
@@ -311,6 +312,7 @@ def term_grads(setup):
     return peak, total, full
 
   names, seen = sorted(_terms(cfg)), {}
+  grads = jax.jit(grads).lower(dict.fromkeys(names, jnp.float32(0))).compile(FAST_COMPILE)
 
   def call(weights: dict):
     key = tuple(float(weights.get(n, 0.0)) for n in names)
@@ -403,6 +405,8 @@ def test_follower_and_speaker_learn_a_handful_of_episodes(setup, smoke_step):
 # factual IL. seq2seq_base, rcm_base and sf_bt add no computation of their own (sf_bt: the BT
 # terms above, read by the sf follower of sf_base): they run with --all-presets.
 COVERING = {f"{f}_ccc" for f in ("seq2seq", "sf", "rcm")} | {"seq2seq_bt", "rcm_bt", "sf_base"}
+# Steps other tests run too, as runs compile them (sf_base's trains 600 steps above).
+SHARED_STEPS = ("sf_ccc", "sf_base")
 
 
 @pytest.mark.parametrize("preset", [pytest.param(p, marks=SHARES_SF_CCC_STEP) if p == "sf_ccc"
@@ -415,6 +419,8 @@ def test_one_train_step_of_every_preset(setup, preset, request, smoke_step):
   cfg, agents, step = smoke_step(preset)
   state = train.init_state(cfg, agents)
   lab, u = _batches(ds, unl, cfg, 0)
+  if preset not in SHARED_STEPS:  # this test's alone: compiled for one step
+    step = step.lower(world, state, lab, u).compile(FAST_COMPILE)
   state, m = step(world, state, lab, u)
   m = jax.device_get(m)
   assert _finite(m) and _finite(state.params)
