@@ -59,6 +59,7 @@ import time
 
 import numpy as np
 
+from cccjax import hostmem
 from experiments.cli import DEFAULT_CACHE
 
 PRESETS = ("sf_base", "rcm_base", "sf_ccc", "seq2seq_ccc")
@@ -92,7 +93,8 @@ def machine() -> dict:
   d = jax.devices()[0]
   return dict(info, platform=d.platform, device=d.device_kind, device_count=jax.device_count(),
               jax=jax.__version__, jaxlib=jaxlib.__version__, flax=flax.__version__,
-              xla_flags=os.environ.get("XLA_FLAGS", ""), python=platform.python_version())
+              xla_flags=os.environ.get("XLA_FLAGS", ""), python=platform.python_version(),
+              huge_pages=hostmem.huge_pages_on())
 
 
 def peak_rss_mb() -> float:
@@ -990,7 +992,8 @@ def _row_order(r: dict) -> tuple:
 def machine_line(m: dict) -> str:
   return (f"{m['cpu']} (family/model {m.get('cpu_family_model', '?')}"
           f"{', AVX-512' if m.get('avx512') else ''}), {m['cores']} cores, {m['device']};"
-          f" jax {m['jax']}, jaxlib {m['jaxlib']}, flax {m['flax']}")
+          f" jax {m['jax']}, jaxlib {m['jaxlib']}, flax {m['flax']}"
+          f"{'; huge pages' if m.get('huge_pages') else ''}")
 
 
 def _f(v, fmt="{:.2f}"):

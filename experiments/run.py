@@ -154,13 +154,13 @@ def versions() -> dict:
 
 def device_info() -> dict:
   import jax
-  from cccjax import xla
+  from cccjax import hostmem, xla
   d = jax.devices()[0]
   return dict(platform=d.platform, kind=d.device_kind, count=jax.device_count(),
               processes=jax.process_count(),
               cpu=platform.processor() or platform.machine(), cores=os.cpu_count(),
               xla_flags=os.environ.get("XLA_FLAGS", ""),
-              compiler_options=xla.compiler_options())
+              compiler_options=xla.compiler_options(), huge_pages=hostmem.huge_pages_on())
 
 
 def refuse_foreign_dir(workdir: str) -> None:

@@ -76,6 +76,12 @@ def test_a_second_run_on_a_live_directory_exits_2(uninterrupted):
   assert (f"--workdir {ref}: in use by a live run (pid {holder['pid']} on host {holder['host']})"
           in second.stderr)
   assert holder["host"] == socket.gethostname()
+  # The holder's pid is the started process's: its re-execution with huge pages kept the pid.
+  from cccjax import hostmem
+  device = json.loads((ref / "config.json").read_text())["device"]
+  assert device["huge_pages"] == (hostmem.huge_pages_on() or
+                                  hostmem.huge_pages_env(dict(os.environ), hostmem.thp_mode())
+                                  is not None)
   rows = [json.loads(line) for line in (ref / "metrics.jsonl").read_text().splitlines()]
   assert len({(r["step"], r["kind"]) for r in rows}) == len(rows)  # every row written once
 
