@@ -140,9 +140,10 @@ class Checkpoints:
     """A checkpoint (default: the newest) as a nested dict of numpy arrays, without a target:
     {"step", "params", "opt_state", "baselines", "key"} (the key as raw key data)."""
     if step is None:
-      if not self.steps():
+      steps = self.steps()
+      if not steps:
         raise ValueError(f"{self.directory}: no checkpoint")
-      step = self.steps()[-1]
+      step = steps[-1]
     meta = self._metadata(step)
     if _MANIFEST not in meta:
       raise ValueError(f"{self.directory}: checkpoint {step} predates packed checkpoints;"

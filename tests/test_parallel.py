@@ -68,11 +68,10 @@ def train_steps(preset, ds, world, unl, mesh, built=None, compiler_options=None)
   world = parallel.replicate(mesh, world)
   out = {}
   for i in range(STEPS):
-    lab, u = _batches(ds, unl, cfg, i)
+    lab, u = (parallel.shard_batch(mesh, b) for b in _batches(ds, unl, cfg, i))
     if i == 0 and compiler_options is not None:
-      step = step.lower(world, state, parallel.shard_batch(mesh, lab),
-                        parallel.shard_batch(mesh, u)).compile(compiler_options)
-    state, m = step(world, state, parallel.shard_batch(mesh, lab), parallel.shard_batch(mesh, u))
+      step = step.lower(world, state, lab, u).compile(compiler_options)
+    state, m = step(world, state, lab, u)
     out.update(_flat(f"metrics{i}", m))
   out.update(_flat("params", state.params))
   out.update(_flat("opt_state", state.opt_state))
