@@ -18,7 +18,7 @@ from cccjax.constants import NUM_VIEWS, SUCCESS_RADIUS
 from cccjax.data.features import open_store
 from cccjax.data.graphs import load_connectivity, load_graphs, with_feature_rows
 from cccjax.data.synthetic import (GENERATOR_VERSION, appearance_codes, ensure_world,
-                                   generate_world, is_complete, tokenize)
+                                   generate_world, is_complete, make_config, tokenize)
 from cccjax.data.synthetic.__main__ import main as cli_main
 from cccjax.data.synthetic.language import turn_class
 
@@ -286,3 +286,15 @@ def test_ensure_world_caches_and_repairs(tmp_path):
   assert not is_complete(path)
   assert ensure_world(str(tmp_path), "tiny", 2) == path
   assert marker.read_bytes() == original and is_complete(path, "tiny", 2)
+
+
+def test_ensure_world_regenerates_when_a_size_changes(tmp_path):
+  """A cached world made with other settings of the same size name is not reused."""
+  path = ensure_world(str(tmp_path), "tiny", 3)
+  world_json = Path(path, "world.json")
+  manifest = json.loads(world_json.read_text())
+  manifest["config"]["test_paths"] += 1  # as if the size's settings had changed since
+  world_json.write_text(json.dumps(manifest))
+  assert is_complete(path, "tiny", 3) and not is_complete(path, "tiny", 3, make_config("tiny"))
+  assert ensure_world(str(tmp_path), "tiny", 3) == path
+  assert is_complete(path, "tiny", 3, make_config("tiny"))

@@ -98,11 +98,12 @@ SIZES: dict[str, WorldConfig] = {
         train_paths=2400, val_seen_paths=150, val_unseen_paths=250, test_paths=200,
         feature_dim=64),
     # A low-resource protocol: few training houses and instructions (the baseline overfits them),
-    # unseen houses as in `small`; unlabeled paths are sampled from the training houses.
+    # unseen houses as in `small`; unlabeled paths are sampled from the training houses. Choice: 10
+    # test houses and 500 paths, so that a 0.02 SR difference stands above one split's noise.
     "lowres": WorldConfig(
-        name="lowres", train_houses=4, val_unseen_houses=6, test_houses=4,
+        name="lowres", train_houses=4, val_unseen_houses=6, test_houses=10,
         floor_probs=(0.5, 0.5), floor_area=(100.0, 180.0),
-        train_paths=200, val_seen_paths=150, val_unseen_paths=250, test_paths=200,
+        train_paths=200, val_seen_paths=150, val_unseen_paths=250, test_paths=500,
         feature_dim=64),
     # R2R scale (61 / 11 / 18 scans; 4,675 / 340 / 783 / 1,391 paths).
     "large": WorldConfig(

@@ -283,8 +283,10 @@ def cache_dir_name(size: str, seed: int, feature_dim: int | None = None) -> str:
   return f"{size}-seed{seed}{fd}-v{GENERATOR_VERSION}"
 
 
-def is_complete(path: str, size: str | None = None, seed: int | None = None) -> bool:
-  """True when path holds a whole world: manifest present, every file there with its hash."""
+def is_complete(path: str, size: str | None = None, seed: int | None = None,
+                cfg: WorldConfig | None = None) -> bool:
+  """True when path holds a whole world: manifest present, every file there with its hash (and,
+  given `cfg`, generated with exactly those settings: a size's settings may change)."""
   mpath = os.path.join(path, MANIFEST)
   try:
     with open(mpath) as f:
@@ -293,6 +295,8 @@ def is_complete(path: str, size: str | None = None, seed: int | None = None) -> 
     return False
   if m.get("version") != GENERATOR_VERSION or (size is not None and m.get("size") != size) or \
       (seed is not None and m.get("seed") != seed):
+    return False
+  if cfg is not None and m.get("config") != json.loads(json.dumps(dataclasses.asdict(cfg))):
     return False
   for rel, digest in m.get("files", {}).items():
     p = os.path.join(path, rel)
@@ -306,7 +310,7 @@ def ensure_world(cache_dir: str, size: str, seed: int, feature_dim: int | None =
   cfg = make_config(size, feature_dim)
   seed = _check_seed(seed)
   path = os.path.join(cache_dir, cache_dir_name(cfg.name, seed, feature_dim))
-  if is_complete(path, cfg.name, seed):
+  if is_complete(path, cfg.name, seed, cfg):
     return path
   tmp = f"{path}.tmp-{os.getpid()}"
   shutil.rmtree(tmp, ignore_errors=True)
