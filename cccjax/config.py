@@ -13,13 +13,13 @@ import types
 import typing
 from typing import Any, Callable, Mapping
 
-from cccjax.constants import LAMBDA_LOGITS
+from cccjax.constants import CREATOR_MIXES, LAMBDA_LOGITS
 
 FOLLOWERS = ("seq2seq", "sf", "rcm")
 SCALES = ("smoke", "cpu", "lowres", "paper")
 
 
-_CHOICES = dict(disc_loss=("bce", "difference"), creator_logit=LAMBDA_LOGITS,
+_CHOICES = dict(disc_loss=("bce", "difference"), creator_logit=LAMBDA_LOGITS, creator_mix=CREATOR_MIXES,
                 prng_impl=("rbg", "threefry2x32", "unsafe_rbg"), instructions=("paired", "unrelated"),
                 follower=FOLLOWERS, scale=SCALES)
 
@@ -174,6 +174,7 @@ class Config:
   w_l2: float = 1.0  # Eq. 12's weight
   w_adv: float = 1.0
   creator_logit: str = "centred"  # or "paper": λ's logit as Eq. 11 writes it (models/creator.py)
+  creator_mix: str = "convex"  # or "norm": each mixed view keeps the interpolated norm (creator.mix)
   w_disc: float = 1.0
   disc_loss: str = "bce"  # or "difference": the paper's d(V̄) - d(V) as written (losses.py)
   clip_norm: float = 40.0

@@ -20,6 +20,8 @@ ANGLE_FEAT_DIM = 128  # [sin h, cos h, sin e, cos e] interleaved, repeated 32 ti
 
 # The creator's λ logit: "centred" (the default, models/creator.py) or "paper" (Eq. 11 as written).
 LAMBDA_LOGITS = ("centred", "paper")
+# How the creator mixes a view with its reference (models/creator.py: `mix`).
+CREATOR_MIXES = ("convex", "norm")
 
 # Vocabulary specials: PAD/UNK/EOS are the first lines of the R2R vocab files; BOS is appended.
 PAD = 0

@@ -39,7 +39,8 @@ def make_agents(cfg: Config, vocab_size: int, feat_dim: int) -> Agents:
   mc = model_config(cfg.scale, vocab_size)
   kind = "envdrop" if cfg.follower == "rcm" else cfg.follower  # RCM: the EnvDrop architecture
   return Agents(follower=make_follower(kind, mc, feat_dim), speaker=make_speaker(mc, feat_dim),
-                creator=make_creator(mc, feat_dim, cfg.method.use_reference, cfg.creator_logit),
+                creator=make_creator(mc, feat_dim, cfg.method.use_reference, cfg.creator_logit,
+                                     cfg.creator_mix),
                 discriminator=make_discriminator(mc, feat_dim))
 
 

@@ -39,7 +39,7 @@ class NudgedCreator:
                               train)
     lam = lam + self.delta
     m = self.base.module
-    return mix(pano, ref_pano if m.use_reference else None, lam, m.feat_dim), lam
+    return mix(pano, ref_pano if m.use_reference else None, lam, m.feat_dim, m.mix_form), lam
 
   def __getattr__(self, name):
     return getattr(self.base, name)

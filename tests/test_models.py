@@ -616,6 +616,16 @@ def test_mix_formula():
   q = np.exp(vr @ v - (vr @ v).max())
   close(cf0[1, 0, 7, :f], (q / q.sum()) @ vr)
   close(mix(pano, None, 0.3 * ones, f)[..., :f], 0.3 * pano[..., :f])
+  # "norm": the convex mix's direction, at the interpolated norm; λ = 1 and λ = 0 as before.
+  lam = jnp.asarray(np.random.default_rng(4).uniform(size=ones.shape).astype(np.float32))
+  conv, kept = (np.asarray(mix(pano, ref, lam, f, form))[..., :f] for form in ("convex", "norm"))
+  n = lambda x: np.linalg.norm(x, axis=-1)
+  want = np.asarray(lam) * n(np.asarray(pano)[..., :f]) + (1 - np.asarray(lam)) * n(cf0[..., :f])
+  close(n(kept), want)
+  close(kept / n(kept)[..., None], conv / n(conv)[..., None])
+  close(mix(pano, ref, ones, f, "norm"), pano)
+  close(mix(pano, ref, jnp.zeros_like(ones), f, "norm"), cf0)
+  close(mix(pano, None, 0.3 * ones, f, "norm"), mix(pano, None, 0.3 * ones, f))  # no g: as convex
 
 
 def test_creator_reference_use():

@@ -17,7 +17,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from cccjax.constants import ANGLE_FEAT_DIM, EOS, LAMBDA_LOGITS, NUM_VIEWS, PAD
+from cccjax.constants import ANGLE_FEAT_DIM, CREATOR_MIXES, EOS, LAMBDA_LOGITS, NUM_VIEWS, PAD
 from cccjax.models.layers import (Dropout, LSTM, LSTMState, ModelConfig, SeqEncoder, SoftDotAttention,
                                   check_view_dim, masked_max, rngs_for)
 
@@ -60,13 +60,18 @@ class _Instruction(nn.Module):
     return drop(enc.outputs, deterministic=deterministic), LSTMState(enc.final.c, h0)
 
 
-def mix(pano: jax.Array, ref_pano: jax.Array | None, lam: jax.Array, feat_dim: int) -> jax.Array:
-  """v̄_k = λ_k v_k + (1-λ_k) g_k on the visual dims (Eq. 11); g = 0 when ref_pano is None."""
+def mix(pano: jax.Array, ref_pano: jax.Array | None, lam: jax.Array, feat_dim: int,
+        form: str = "convex") -> jax.Array:
+  """v̄_k = λ_k v_k + (1-λ_k) g_k on the visual dims (Eq. 11); g = 0 when ref_pano is None.
+
+  form "norm" rescales each mixed view to λ_k |v_k| + (1-λ_k) |g_k|: a convex mix of two
+  different views is shorter than either (|v̄|/|v| about 0.87 at λ = 0.67 on the synthetic
+  features), a cue by which the discriminator tells Ē from E without judging (X, A)."""
   # pano, ref_pano: (B, T, 36, D) float32; lam: (B, T, 36) float32
   vis, ang = pano[..., :feat_dim], pano[..., feat_dim:]
   if ref_pano is None:
     # Choice (paper silent): without V^r, g_k = 0, i.e. replaced views are masked out ("randomly masking
-    # a part of the original scene", Table 4), with λ still learned.
+    # a part of the original scene", Table 4), with λ still learned; no norm to keep.
     g = jnp.zeros_like(vis)
   else:
     ref = ref_pano[..., :feat_dim]
@@ -74,7 +79,11 @@ def mix(pano: jax.Array, ref_pano: jax.Array | None, lam: jax.Array, feat_dim: i
     q = jax.nn.softmax(jnp.einsum("btkf,btjf->btkj", vis, ref), axis=-1)
     g = jnp.einsum("btkj,btjf->btkf", q, ref)
   lam = lam[..., None]
-  return jnp.concatenate([lam * vis + (1.0 - lam) * g, ang], axis=-1)
+  out = lam * vis + (1.0 - lam) * g
+  if form == "norm" and ref_pano is not None:
+    norm = lambda x: jnp.sqrt(jnp.sum(x * x, axis=-1, keepdims=True) + 1e-12)
+    out = out * ((lam * norm(vis) + (1.0 - lam) * norm(g)) / norm(out))
+  return jnp.concatenate([out, ang], axis=-1)
 
 
 def rebuild_action(cf_pano: jax.Array, act: jax.Array, act_view: jax.Array,
@@ -97,10 +106,13 @@ class CreatorModule(nn.Module):
   # "paper": λ_k = sigmoid(u^T W3 v_k) as Eq. 11 writes it. "centred" (default): sigmoid(b + u^T W3
   # (v_k - mean_j v_j)), so W3 only sees how views differ within a panorama; see `lambda_logits`.
   lambda_logit: str = "centred"
+  mix_form: str = "convex"  # or "norm": see `mix`
 
   def setup(self):
     if self.lambda_logit not in LAMBDA_LOGITS:
       raise ValueError(f"unknown lambda_logit {self.lambda_logit!r}; expected {LAMBDA_LOGITS}")
+    if self.mix_form not in CREATOR_MIXES:
+      raise ValueError(f"unknown mix form {self.mix_form!r}; expected {CREATOR_MIXES}")
     c = self.cfg
     self.text = _Instruction(c)
     self.drop = Dropout(c.dropout)
@@ -147,7 +159,7 @@ class CreatorModule(nn.Module):
     u = self.descriptor(pano, act, route_mask, tokens, tok_mask, train)
     lam = jax.nn.sigmoid(self.lambda_logits(pano, u))
     ref = ref_pano if self.use_reference else None
-    return mix(pano, ref, lam, self.feat_dim), lam
+    return mix(pano, ref, lam, self.feat_dim, self.mix_form), lam
 
 
 class DiscriminatorModule(nn.Module):
@@ -229,8 +241,8 @@ class Discriminator:
 
 
 def make_creator(cfg: ModelConfig, feat_dim: int, use_reference: bool = True,
-                 lambda_logit: str = "centred") -> Creator:
-  return Creator(CreatorModule(cfg, feat_dim, use_reference, lambda_logit))
+                 lambda_logit: str = "centred", mix_form: str = "convex") -> Creator:
+  return Creator(CreatorModule(cfg, feat_dim, use_reference, lambda_logit, mix_form))
 
 
 def make_discriminator(cfg: ModelConfig, feat_dim: int) -> Discriminator:
