@@ -171,7 +171,9 @@ class Config:
   il_weight_aug: float = 1.0  # BT augmentation (EnvDrop: 0.6 with rcm)
   w_cycle: float = 1.0
   w_cf_task: float = 1.0
-  w_l2: float = 1.0  # Eq. 12's weight
+  # Eq. 12's weight on L_ℓ2 as RMS (losses.creator_l2). Choice (measured, README): 2.5; at 1 the
+  # follower's IL on Ē outpushed it on every view and λ drifted towards keep-everything.
+  w_l2: float = 2.5
   w_adv: float = 1.0
   creator_logit: str = "centred"  # or "paper": λ's logit as Eq. 11 writes it (models/creator.py)
   creator_mix: str = "convex"  # or "norm": each mixed view keeps the interpolated norm (creator.mix)
