@@ -20,7 +20,7 @@ import sys
 import numpy as np
 
 from experiments import run as run_cli
-from experiments.cli import int_at_least
+from experiments.cli import UsageError, int_at_least
 
 FOLLOWER = ("sr", "spl", "ne", "osr", "tl", "ndtw")
 SPEAKER = ("bleu1", "bleu4", "cider", "meteor", "rouge_l")
@@ -33,6 +33,9 @@ def parse_args(argv):
   p.add_argument("--seeds", nargs="+", type=int_at_least(0), default=[0, 1, 2])
   p.add_argument("--scale", default="cpu")
   p.add_argument("--steps", type=int_at_least(1))
+  p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
+                 help="config overrides for every run, as in run (a run directory trained with"
+                      " other values is refused)")
   p.add_argument("--split", default="val_unseen")
   p.add_argument("--checkpoint", choices=("final", "best"), default="final",
                  help="final: the last step's agents; best: the checkpoint of best val_unseen SR"
@@ -80,7 +83,8 @@ def foreign_run(workdir: str, preset: str, seed: int, args) -> str | None:
     return None
   record = _record_of(workdir)
   cfg, ver = record["config"], record["versions"]
-  want = dict(preset=preset, seed=seed, scale=args.scale, steps=args.steps)
+  want = dict(preset=preset, seed=seed, scale=args.scale, steps=args.steps,
+              **run_cli._parse_overrides(args.set))
   got = {k: cfg.get(k) for k in want}
   if got != want:
     return ", ".join(f"{k} {got[k]!r} (this sweep: {want[k]!r})" for k in want if got[k] != want[k])
@@ -103,6 +107,8 @@ def train_one(args, preset: str, seed: int, workdir: str) -> dict:
             "--no-progress"]
     if args.steps:
       argv += ["--steps", str(args.steps)]
+    if args.set:
+      argv += ["--set", *args.set]
     if args.data_dir:
       argv += ["--data_dir", args.data_dir]
     rc = run_cli.main(argv)
@@ -170,8 +176,25 @@ def paired_table(rows: list[dict], baseline: str, keys=("sr", "spl", "speaker_bl
   return "\n".join(lines)
 
 
+def check_configs(args, presets) -> str | None:
+  """Why some run of the sweep could not start (a preset, scale or --set value that does not
+  exist, one line naming it), or None: checked before anything is written."""
+  for preset in presets:
+    ns = argparse.Namespace(preset=preset, scale=args.scale, seed=0, steps=args.steps,
+                            set=args.set)
+    try:
+      run_cli.build_config(ns)
+    except (UsageError, KeyError) as e:  # KeyError: a scale that does not exist
+      return str(e.args[0])
+  return None
+
+
 def main(argv=None) -> int:
   args = parse_args(argv)
+  why = check_configs(args, presets_of(args))
+  if why:
+    print(f"error: {why}", file=sys.stderr)
+    return 2
   os.makedirs(args.out, exist_ok=True)
   rows, missing = [], []
   for preset in presets_of(args):

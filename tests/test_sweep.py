@@ -68,3 +68,29 @@ def test_paired_differences_pair_seeds_and_bound_the_mean():
   assert cells[4] == "n/a" and cells[5].startswith("+0.000")
   assert "| sf_base |" not in table
   assert sweep.paired_table(rows, "sf_base") == table  # a fixed bootstrap generator
+
+
+@pytest.mark.parametrize("argv, named", [
+    (["--preset", "sf_nope"], "unknown preset 'sf_nope'"),
+    (["--scale", "huge"], "unknown scale 'huge'; valid scales: smoke, cpu, lowres, paper"),
+    (["--set", "w_l2=-1"], "--set w_l2=-1: expected"),
+    (["--set", "nope=1"], "--set 'nope=1': expected FIELD=VALUE"),
+])
+def test_a_sweep_that_cannot_run_exits_2_before_writing(tmp_path, capsys, argv, named):
+  out = tmp_path / "sweep"
+  assert sweep.main(argv + ["--out", str(out)]) == 2
+  assert named in capsys.readouterr().err and not out.exists()
+
+
+def test_a_run_trained_with_other_set_values_is_refused(tmp_path, capsys):
+  import cccjax
+  from experiments import run
+  run_dir = tmp_path / "sweep" / "sf_ccc-seed0"
+  run_dir.mkdir(parents=True)
+  record = dict(config=dict(preset="sf_ccc", seed=0, scale="lowres", steps=None, w_l2=2.5),
+                versions=dict(cccjax=cccjax.__version__, format=run.FORMAT_VERSION))
+  (run_dir / "config.json").write_text(json.dumps(record))
+  args = sweep.parse_args(["--scale", "lowres", "--set", "w_l2=1"])
+  assert "w_l2 2.5 (this sweep: 1)" in sweep.foreign_run(str(run_dir), "sf_ccc", 0, args)
+  assert sweep.foreign_run(str(run_dir), "sf_ccc", 0, sweep.parse_args(
+      ["--scale", "lowres", "--set", "w_l2=2.5"])) is None
