@@ -275,7 +275,8 @@ BAD_VALUES = dict(
     il_weight=("true", "-0.2"), il_weight_aug=("[1]", "-1"), w_cycle=("null", "-1"),
     w_cf_task=("one", "-1e-3"), w_l2=("false", "NaN"), w_adv=("{}", "-1"), w_disc=("x", "Infinity"),
     clip_norm=("big", "0"), env_dropout=("half", "1"), baseline_momentum=("0.9.1", "1.5"),
-    creator_logit=("3", "sigmoid"), disc_loss=("1", "hinge"), prng_impl=("0", "philox"),
+    creator_logit=("3", "sigmoid"), creator_mix=("1", "max"), disc_loss=("1", "hinge"),
+    prng_impl=("0", "philox"),
     instructions=("true", "shuffled"))
 OWN_OPTION = ("seed", "steps")
 BAD_OPTIONS = (["--ckpt_every", "0"], ["--ckpt_every", "often"], ["--world_seed", "-1"],
