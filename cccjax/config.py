@@ -13,13 +13,14 @@ import types
 import typing
 from typing import Any, Callable, Mapping
 
-from cccjax.constants import CREATOR_MIXES, LAMBDA_LOGITS
+from cccjax.constants import BT_SPEAKERS, CREATOR_MIXES, LAMBDA_LOGITS
 
 FOLLOWERS = ("seq2seq", "sf", "rcm")
 SCALES = ("smoke", "cpu", "lowres", "paper")
 
 
 _CHOICES = dict(disc_loss=("bce", "difference"), creator_logit=LAMBDA_LOGITS, creator_mix=CREATOR_MIXES,
+                bt_speaker=BT_SPEAKERS,
                 prng_impl=("rbg", "threefry2x32", "unsafe_rbg"), instructions=("paired", "unrelated"),
                 follower=FOLLOWERS, scale=SCALES)
 
@@ -181,6 +182,10 @@ class Config:
   disc_loss: str = "bce"  # or "difference": the paper's d(V̄) - d(V) as written (losses.py)
   clip_norm: float = 40.0
   env_dropout: float = 0.4  # BT environmental dropout (REFERENCE B3)
+  # BT's speaker after pretraining: "frozen" as EnvDrop, whose speaker was trained to convergence
+  # first; "nll": it keeps its NLL on the labelled batch (never a gradient from the paths it labels),
+  # for budgets where pretraining stops before the speaker has converged (README, low-resource).
+  bt_speaker: str = "frozen"
   baseline_momentum: float = 0.9
   # Choice: the RBG generator for every key. Dropout masks are drawn at every decoder step and
   # threefry's loops dominate CPU compile and run time (REFERENCE H); RBG is one XLA op.

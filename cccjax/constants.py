@@ -16,12 +16,19 @@ LEVEL_ROW = 1
 # Horizontal half field of view of a view (vfov 60, 640x480): neighbours within it are navigable.
 HALF_HFOV = math.radians(40.0)
 
-ANGLE_FEAT_DIM = 128  # [sin h, cos h, sin e, cos e] interleaved, repeated 32 times.
+# A view's angles: [sin h, cos h, sin e, cos e]. EnvDrop feeds them repeated 32 times (REFERENCE C8);
+# here arrays carry the 4 values once and each layer that reads them sums its 32 copies of every
+# weight row: the same function of the same parameters, on a third of the data (models/layers.py).
+ANGLE_DIM = 4
+ANGLE_FEAT_DIM = 128  # the tiled size the parameters are shaped for
+ANGLE_REPEATS = ANGLE_FEAT_DIM // ANGLE_DIM
 
 # The creator's λ logit: "centred" (the default, models/creator.py) or "paper" (Eq. 11 as written).
 LAMBDA_LOGITS = ("centred", "paper")
 # How the creator mixes a view with its reference (models/creator.py: `mix`).
 CREATOR_MIXES = ("convex", "norm")
+# BT's speaker while it labels paths: frozen (EnvDrop) or still trained on the labelled data (NLL).
+BT_SPEAKERS = ("frozen", "nll")
 
 # Vocabulary specials: PAD/UNK/EOS are the first lines of the R2R vocab files; BOS is appended.
 PAD = 0

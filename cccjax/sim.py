@@ -21,7 +21,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from cccjax.constants import (ANGLE_FEAT_DIM, HALF_HFOV, LEVEL_ROW, LOW_DOWN, LOW_FORWARD,
+from cccjax.constants import (HALF_HFOV, LEVEL_ROW, LOW_DOWN, LOW_FORWARD,
                               LOW_LEFT, LOW_RIGHT, LOW_STOP, LOW_UP, NUM_ELEVATIONS, NUM_HEADINGS,
                               NUM_VIEWS, SUCCESS_RADIUS, VIEW_STEP)
 from cccjax.data.graphs import Graphs
@@ -56,25 +56,25 @@ class SimState:
 
 
 class PanoObs(NamedTuple):
-  pano: jax.Array  # (B, 36, F + 128) view features, angles relative to the camera heading
-  cand: jax.Array  # (B, K + 1, F + 128) candidate features; slot K (STOP) is zeros
+  pano: jax.Array  # (B, 36, F + 4) view features, angles relative to the camera heading
+  cand: jax.Array  # (B, K + 1, F + 4) candidate features; slot K (STOP) is zeros
   cand_mask: jax.Array  # (B, K + 1) bool; STOP always valid
   cand_view: jax.Array  # (B, K + 1) int32 view each candidate is seen in (STOP: camera view)
-  heading_feat: jax.Array  # (B, 128) angle feature of the camera's absolute heading/elevation
+  heading_feat: jax.Array  # (B, 4) angle feature of the camera's absolute heading/elevation
 
 
 class LowObs(NamedTuple):
-  front: jax.Array  # (B, F + 128) feature of the camera's current view
+  front: jax.Array  # (B, F + 4) feature of the camera's current view
   forward_ok: jax.Array  # (B,) bool some neighbour is in view
   action_mask: jax.Array  # (B, 6) bool valid low-level actions
 
 
 def angle_feature(heading, elevation):
-  """(..., 128): [sin h, cos h, sin e, cos e] interleaved, repeated 32 times (EnvDrop order)."""
+  """(..., 4): [sin h, cos h, sin e, cos e], EnvDrop's order; EnvDrop repeats them 32 times, which
+  the layers reading them account for in their weights (REFERENCE C8, models/layers.py)."""
   h = jnp.asarray(heading, jnp.float32)
   e = jnp.asarray(elevation, jnp.float32)
-  quad = jnp.stack([jnp.sin(h), jnp.cos(h), jnp.sin(e), jnp.cos(e)], axis=-1)
-  return jnp.tile(quad, (1,) * h.ndim + (ANGLE_FEAT_DIM // 4,))
+  return jnp.stack([jnp.sin(h), jnp.cos(h), jnp.sin(e), jnp.cos(e)], axis=-1)
 
 
 def view_heading(view):
@@ -86,7 +86,7 @@ def view_elevation(view):
 
 
 def pano_angles(view):
-  """(..., 36, 128) angle features of the 36 views relative to the camera at `view` (computed, not a
+  """(..., 36, 4) angle features of the 36 views relative to the camera at `view` (computed, not a
   table: a constant table would be embedded in every compiled program)."""
   ix = jnp.arange(NUM_VIEWS)
   rel_h = view_heading(ix) - view_heading(view)[..., None]

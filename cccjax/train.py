@@ -192,7 +192,8 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
         out.update(rl_metrics)
       if method.cycle_x:
         routes.append(rollout.rollout_route(world, lab, ro_s, s.route_len, scene))
-    n = len(routes) if not method.bt or method.cycle_x else 0  # BT's speaker is frozen: no NLL
+    bt_frozen = method.bt and cfg.bt_speaker == "frozen"  # `method` may be the pretraining one
+    n = len(routes) if not bt_frozen or method.cycle_x else 0  # a frozen speaker: no NLL
     if Bu:
       routes.append(rollout.route_of_batch(world, unl))
     T = max(r.mask.shape[1] for r in routes)
@@ -218,7 +219,7 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
                                  _cat([t[1] for t in tf]), _cat([_pad_tokens(t[2], L) for t in tf]),
                                  _cat([_pad_tokens(t[3], L) for t in tf]), k(2), True,
                                  decoding_policy=policy)
-      if not method.bt:
+      if not bt_frozen:
         out["nll"] = jax.vmap(losses.speaker_nll)(by_env(lp[:N]), by_env(lm[:N]))
       if method.cycle_x:
         t = jax.vmap(functools.partial(losses.batched_cycle_term, follower_scores=False))(
@@ -311,7 +312,8 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
     if method.bt:
       Xu_route = rollout.route_of_batch(world, unl)
       Bu = unl["tokens"].shape[0]
-      # A frozen speaker labels sampled paths under env dropout; the follower sees the same mask.
+      # The speaker labels sampled paths under env dropout (no gradient: frozen or trained on the
+      # labelled batch only, cfg.bt_speaker); the follower sees the same mask.
       emask = _env_mask(k(20), Bu, F, cfg.env_dropout)
       sp = jax.lax.stop_gradient(params["speaker"])
       mu, mmu = spk.encode(sp, Xu_route.pano, Xu_route.act, Xu_route.mask, None, False, emask)
@@ -364,7 +366,7 @@ def make_train_step(cfg: Config, agents: Agents, method: Method | None = None,
   mesh = parallel.make_mesh() if mesh is None else mesh
   loss = make_loss(cfg, agents, method)
   opt = make_optimizer(cfg)
-  frozen = ("speaker",) if method.bt else ()
+  frozen = ("speaker",) if method.bt and cfg.bt_speaker == "frozen" else ()
 
   def train_step(world: sim.World, state: TrainState, labeled: dict, unlabeled: dict):
     key = jax.random.fold_in(state.key, state.step)

@@ -952,11 +952,26 @@ def run_child(spec: dict, timeout: float) -> dict:
   return dict(spec, error=f"exit {p.returncode}: " + " | ".join(tail))
 
 
+def import_cccjax_from(source: str) -> str:
+  """Makes `import cccjax` load the package under `source` (a --compare child's revision) and
+  returns where it loaded from. `experiments/__init__` has already imported the working tree's
+  package (for huge pages): it is dropped first, or every later submodule import would come from
+  the working tree too, and the "base" would be the tree."""
+  for name in [m for m in sys.modules if m == "cccjax" or m.startswith("cccjax.")]:
+    del sys.modules[name]
+  sys.path.insert(0, source)
+  import cccjax
+  got = os.path.dirname(os.path.dirname(os.path.abspath(cccjax.__file__)))
+  if os.path.realpath(got) != os.path.realpath(source):
+    raise RuntimeError(f"--compare: cccjax was imported from {got}, not from {source}")
+  return got
+
+
 def child_main(spec: dict) -> int:
   what = spec.pop("what")
   source = spec.pop("source_dir", None)
   if source:  # --compare: import cccjax from a checkout of another revision
-    sys.path.insert(0, source)
+    import_cccjax_from(source)
   cache = spec.pop("compilation_cache", None)
   if cache:  # --compare --rounds: later rounds load the program round 1 compiled
     import jax
@@ -1119,7 +1134,10 @@ def compare(args, mach: dict, specs: list[dict]) -> int:
           child = dict(spec, source_dir=source) if source else dict(spec)
           if args.rounds > 1:  # the compile of round 1 is the one reported
             child["compilation_cache"] = os.path.join(cache, side)
-          rounds[side].append(run_child(child, args.timeout_s))
+          row = run_child(child, args.timeout_s)
+          if "error" not in row and (row.get("source") == tmp) != (side == "base"):
+            row = dict(spec, error=f"the {side} ran the cccjax in {row.get('source')}")
+          rounds[side].append(row)
           print("[bench]   " + json.dumps({k: (round(v, 4) if isinstance(v, float) else v)
                                            for k, v in rounds[side][-1].items()
                                            if k != "step_times_s"}), flush=True)

@@ -1,6 +1,7 @@
 """The benchmark's report: every kind of row lands in its table, error rows keep their names."""
 
 import subprocess
+import sys
 
 import pytest
 
@@ -48,5 +49,13 @@ def test_export_revision_extracts_the_package(tmp_path):
     pytest.skip("not a git checkout: --compare needs one")
   commit = bench.export_revision("HEAD", str(tmp_path))
   assert len(commit) == 40 and (tmp_path / "cccjax" / "train.py").exists()
+  # A --compare child has imported the working tree's cccjax (experiments/__init__: huge pages)
+  # before it learns its revision; the revision's package must still be what it runs.
+  (tmp_path / "cccjax" / "marker.py").write_text("")
+  probe = ("import sys; import cccjax.hostmem; from experiments import bench; "
+           f"bench.import_cccjax_from({str(tmp_path)!r}); import cccjax.marker, cccjax.constants; "
+           "print(cccjax.constants.__file__)")
+  out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True)
+  assert out.stdout.strip() == str(tmp_path / "cccjax" / "constants.py")
   with pytest.raises(SystemExit, match="not a git revision"):
     bench.export_revision("no-such-revision", str(tmp_path / "x"))

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 from conftest import FAST_COMPILE  # tiny graphs: XLA:CPU's optimisation time is wasted on them
 
-from cccjax.constants import ANGLE_FEAT_DIM, EOS, NUM_LOW_ACTIONS, NUM_VIEWS, PAD, UNK
+from cccjax.constants import ANGLE_DIM, EOS, NUM_LOW_ACTIONS, NUM_VIEWS, PAD, UNK
 from cccjax.models import (LowObs, PanoObs, make_creator, make_discriminator, make_follower,
                            make_speaker, mix, model_config, rebuild_action, record_action)
-from cccjax.models.layers import (LSTM, Dropout, SeqEncoder, SoftDotAttention, categorical,
-                                  keep_mask, masked_max, masked_softmax, reverse_valid, rngs_for,
-                                  sequence_keep_mask, zero_state)
+from cccjax.models.layers import (LSTM, Dense, Dropout, LSTMState, SeqEncoder, SoftDotAttention,
+                                  categorical, keep_mask, masked_max, masked_softmax, reverse_valid,
+                                  rngs_for, sequence_keep_mask, tile_angles, zero_state)
 
 VOCAB = 12
 BOS = VOCAB - 1
@@ -44,14 +44,14 @@ def tokens_padded(length):
 
 
 def pano_obs(feat_dim, seed=0):
-  d = feat_dim + ANGLE_FEAT_DIM
+  d = feat_dim + ANGLE_DIM
   cand = rand(seed + 1, (B, K1, d)).at[:, -1].set(0.0)  # STOP slot is all zeros
   cand_mask = jnp.array([[1, 1, 1, 1], [1, 0, 0, 1], [0, 1, 0, 1]], bool)
-  return PanoObs(rand(seed, (B, NUM_VIEWS, d)), cand, cand_mask, rand(seed + 2, (B, ANGLE_FEAT_DIM)))
+  return PanoObs(rand(seed, (B, NUM_VIEWS, d)), cand, cand_mask, rand(seed + 2, (B, ANGLE_DIM)))
 
 
 def low_obs(feat_dim, seed=0):
-  return LowObs(rand(seed, (B, feat_dim + ANGLE_FEAT_DIM)), jnp.array([6, 0, 4], jnp.int32))
+  return LowObs(rand(seed, (B, feat_dim + ANGLE_DIM)), jnp.array([6, 0, 4], jnp.int32))
 
 
 def obs_for(kind, feat_dim, seed=0):
@@ -59,7 +59,7 @@ def obs_for(kind, feat_dim, seed=0):
 
 
 def route(feat_dim, t=3, seed=10):
-  d = feat_dim + ANGLE_FEAT_DIM
+  d = feat_dim + ANGLE_DIM
   pano = rand(seed, (B, t, NUM_VIEWS, d))
   act = rand(seed + 1, (B, t, d))
   lengths = np.array([3, 2, 1])
@@ -203,7 +203,7 @@ def test_dropout_masks():
   flat = m.reshape(-1).astype(float)
   assert abs(np.corrcoef(flat[:-1], flat[1:])[0, 1]) < 0.02  # neighbours are not correlated
   assert abs(m.mean(axis=(0, 1)) - 0.7).max() < 0.045  # each last-axis position alike (5 sd)
-  x = rand(0, (8, 36, 5 + ANGLE_FEAT_DIM))
+  x = rand(0, (8, 36, 5 + ANGLE_DIM))
   drop = Dropout(0.4, feat_dim=5)
   y = np.asarray(drop.apply({}, x, False, rngs={"dropout": key(2)}))
   np.testing.assert_array_equal(y[..., 5:], np.asarray(x)[..., 5:])  # angle dims untouched
@@ -257,6 +257,51 @@ def test_soft_dot_attention_hand_checked():
   assert np.all(np.isfinite(np.asarray(grad)))
 
 
+def test_stored_angle_blocks_compute_what_envdrops_tiled_ones_do():
+  """Layers reading 4-value angle blocks (at stored offsets) hold EnvDrop's parameters for the
+  128-dim tiled blocks, initialised alike, and compute what those parameters compute on them."""
+  angles = (5, 15)  # two blocks: [5 visual, angles, 6 other, angles, 2 other]
+  x = rand(0, (3, 5 + ANGLE_DIM + 6 + ANGLE_DIM + 2))
+  xt = tile_angles(x, angles)
+  assert xt.shape == (3, 5 + 128 + 6 + 128 + 2)
+  np.testing.assert_array_equal(xt[:, 5:133], jnp.tile(x[:, 5:9], 32))
+  q, keys = rand(1, (3, 8)), rand(2, (3, 9, 5 + ANGLE_DIM))
+  state, mask = LSTMState(rand(3, (3, 6)), rand(4, (3, 6))), jnp.array([True, False, True])
+  xs, xs_mask = rand(5, (3, 4, x.shape[-1])), jnp.arange(4)[None] < jnp.array([[4], [2], [1]])
+  ctx = rand(6, (3, 9, 5 + ANGLE_DIM))
+
+  def pairs(key):  # (stored-layout module's params, EnvDrop-layout module's params, outputs)
+    out = {}
+    p = Dense(7, angles_in=angles).init(key, x)
+    out["dense"] = (p, nn.Dense(7).init(key, xt),
+                    Dense(7, angles_in=angles).apply(p, x), nn.Dense(7).apply(p, xt))
+    # Stored angle blocks in the output: a dot product with stored keys is the tiled one.
+    w, wt = Dense(5 + ANGLE_DIM, angles_out=(5,), use_bias=False), nn.Dense(133, use_bias=False)
+    p = w.init(key, q)
+    out["dense_out"] = (p, wt.init(key, q), jnp.einsum("bnc,bc->bn", keys, w.apply(p, q)),
+                        jnp.einsum("bnc,bc->bn", tile_angles(keys, (5,)), wt.apply(p, q)))
+    p = LSTM(6, angles).init(key, state, x, mask)
+    out["lstm_step"] = (p, LSTM(6).init(key, state, xt, mask), LSTM(6, angles).apply(p, state, x, mask),
+                        LSTM(6).apply(p, state, xt, mask))
+    p = SeqEncoder(6, True, angles).init(key, xs, xs_mask)
+    out["encoder"] = (p, SeqEncoder(6, True).init(key, tile_angles(xs, angles), xs_mask),
+                      SeqEncoder(6, True, angles).apply(p, xs, xs_mask),
+                      SeqEncoder(6, True).apply(p, tile_angles(xs, angles), xs_mask))
+    for key_dim in (None, 4):
+      att, att_t = SoftDotAttention(key_dim, True, (5,)), SoftDotAttention(key_dim, True)
+      p = att.init(key, q, ctx)
+      got, want = att.apply(p, q, ctx), att_t.apply(p, q, tile_angles(ctx, (5,)))
+      out[f"attention_{key_dim}"] = (p, att_t.init(key, q, tile_angles(ctx, (5,))),
+                                     (got.scores, got.h_tilde, tile_angles(got.context, (5,))),
+                                     (want.scores, want.h_tilde, want.context))
+    return out
+
+  for name, (p, p_tiled, got, want) in fast_jit(pairs)(jax.random.key(0)).items():
+    jax.tree.map(np.testing.assert_array_equal, p, p_tiled)  # names, shapes, initial values
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+      close(a, b)
+
+
 def test_masked_helpers():
   x = jnp.array([[1, 2, 3, 0], [4, 5, 0, 0]])
   m = x != 0
@@ -293,7 +338,7 @@ def test_follower_shapes_and_masks(kind, feat_dim):
   toks, tm = tokens_padded(8)
   ctx, ctx_mask, state = encode(f, params, toks, tm)
   assert ctx.shape == (B, 8, CFG.hidden) and ctx_mask.shape == (B, 8)
-  assert state.act_feat.shape == (B, feat_dim + ANGLE_FEAT_DIM)
+  assert state.act_feat.shape == (B, feat_dim + ANGLE_DIM)
   obs = obs_for(kind, feat_dim)
   new, logits, value = step(f, params, state, obs, ctx, ctx_mask)
   assert value.shape == (B,) and np.all(np.isfinite(np.asarray(value)))
@@ -384,7 +429,7 @@ def test_record_action_feeds_speaker_follower():
   st2 = record_action(st, obs.cand, action)
   feat, cand = np.asarray(st2.act_feat), np.asarray(obs.cand)
   close(feat[0], cand[0, 1])
-  close(feat[1], np.zeros(5 + ANGLE_FEAT_DIM))
+  close(feat[1], np.zeros(5 + ANGLE_DIM))
   close(feat[2], cand[2, 0])
   # The previous action is an input of the next SF step.
   l1 = step(f, params, st, obs, ctx, cm)[1]

@@ -47,12 +47,11 @@ def reference_candidates(conn_file, vp, base_view):
   return [(vid, ix, h, e) for vid, (_, ix, h, e) in found.items()]
 
 
-def test_angle_feature_is_interleaved():
+def test_angle_feature_order():
   f = np.asarray(sim.angle_feature(0.3, -0.5))
-  assert f.shape == (128,)
-  np.testing.assert_allclose(f[:4], [math.sin(0.3), math.cos(0.3), math.sin(-0.5), math.cos(-0.5)],
+  assert f.shape == (4,)  # EnvDrop's 32 copies are folded into the weights (models/layers.py)
+  np.testing.assert_allclose(f, [math.sin(0.3), math.cos(0.3), math.sin(-0.5), math.cos(-0.5)],
                              rtol=1e-6)
-  np.testing.assert_allclose(f[4:8], f[:4])
 
 
 def test_candidates_match_plain_python_reading(r2r_dir, r2r_graphs, r2r_world):

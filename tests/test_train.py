@@ -9,7 +9,7 @@ import pytest
 from conftest import FAST_COMPILE
 
 from cccjax import config, losses, parallel, rollout, sim, train
-from cccjax.constants import EOS, PAD
+from cccjax.constants import ANGLE_DIM, EOS, PAD
 from cccjax.data import r2r
 
 pytestmark = pytest.mark.slow  # train steps compile here: deselect with -m 'not slow'
@@ -98,7 +98,7 @@ def test_decode_early_exit_changes_nothing(setup):
   # EOS made likely, so that every row ends well before the limit and the skip is taken.
   bias = params["params"]["proj"]["bias"]
   params["params"]["proj"]["bias"] = bias.at[EOS].add(4.0)
-  D = ds.feature_dim + 128
+  D = ds.feature_dim + ANGLE_DIM
   pano = jax.random.normal(jax.random.key(1), (3, 4, 36, D))
   act = jax.random.normal(jax.random.key(2), (3, 4, D))
   mask = jnp.arange(4)[None] < jnp.array([[4], [2], [3]])
@@ -128,7 +128,7 @@ def test_a_sampled_instruction_can_be_as_long_as_the_longest_training_one(setup)
   params = spk.init(jax.random.key(0))
   bias = params["params"]["proj"]["bias"]
   params["params"]["proj"]["bias"] = bias.at[EOS].add(-1e4)  # EOS never sampled
-  D = ds.feature_dim + 128
+  D = ds.feature_dim + ANGLE_DIM
   pano = jax.random.normal(jax.random.key(1), (2, 4, 36, D))
   act = jax.random.normal(jax.random.key(2), (2, 4, D))
   mask = jnp.ones((2, 4), bool)
@@ -430,6 +430,25 @@ def test_one_train_step_of_every_preset(setup, preset, request, smoke_step):
   assert (m["gnorm_creator"] > 0) == uses_creator
   assert (m["gnorm_discriminator"] > 0) == (uses_creator and cfg.method.creator_adv)
   assert (m["gnorm_speaker"] > 0) == (not cfg.method.bt)
+
+
+def test_bt_speaker_nll_keeps_training_the_speaker_on_labels_only(setup):
+  """bt_speaker="nll": BT's speaker still takes its NLL step on the labelled batch, and the paths it
+  labels send it no gradient (its gradient is the NLL's alone)."""
+  ds, world, unl = setup
+  cfg = config.make_config("sf_bt", "smoke", bt_speaker="nll")
+  agents = train.make_agents(cfg, len(ds.vocab), ds.feature_dim)
+  state = train.init_state(cfg, agents)
+  lab, u = _batches(ds, unl, cfg, 0)
+  loss = train.make_loss(cfg, agents, cfg.method)
+  nll_only = train.make_loss(cfg, agents, config.METHODS["base"])
+  key = jax.random.key(3, impl=cfg.prng_impl)
+  grad = lambda f: jax.grad(f, has_aux=True)(state.params, world, state.baselines, lab, u, key)
+  (g_bt, aux), (g_base, _) = jax.jit(lambda: (grad(loss), grad(nll_only)),
+                                     compiler_options=FAST_COMPILE)()
+  assert "nll" in aux and any(np.abs(g).max() > 0 for g in jax.tree.leaves(g_bt["speaker"]))
+  jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7),
+               g_bt["speaker"], g_base["speaker"])
 
 
 def test_discriminator_loss_forms_order_real_above_counterfactual():

@@ -17,8 +17,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from cccjax.constants import ANGLE_FEAT_DIM, CREATOR_MIXES, EOS, LAMBDA_LOGITS, NUM_VIEWS, PAD
-from cccjax.models.layers import (Dropout, LSTM, LSTMState, ModelConfig, SeqEncoder, SoftDotAttention,
+from cccjax.constants import ANGLE_DIM, ANGLE_FEAT_DIM, CREATOR_MIXES, EOS, LAMBDA_LOGITS, NUM_VIEWS, PAD
+from cccjax.models.layers import (Dense, Dropout, LSTM, LSTMState, ModelConfig, SeqEncoder, SoftDotAttention,
                                   check_view_dim, masked_max, rngs_for)
 
 
@@ -27,6 +27,8 @@ class _RouteStep(nn.Module):
   h_{t-1}, then a masked LSTM step. Scanned over t by `_RouteLSTM`."""
   hidden: int
   view_attention: bool  # False: the views enter max-pooled (paper Eq. 10-11: V = max-pool(v_k))
+  feat_dim: int  # F: the views' angle values start there
+  act_angles: bool  # the action input is a view feature (angle values at F) or an embedding
 
   @nn.compact
   def __call__(self, state: LSTMState, step: tuple, ctx: jax.Array,
@@ -34,11 +36,13 @@ class _RouteStep(nn.Module):
     # step: (views (B, 36, D), act (B, A), mask (B,) bool); ctx: (B, L, H); ctx_mask: (B, L)
     views, act, mask = step
     x = SoftDotAttention(name="text_att")(state.h, ctx, ctx_mask).context
+    F = self.feat_dim
     if self.view_attention:
-      v = SoftDotAttention(name="view_att")(state.h, views).context
+      v = SoftDotAttention(angles=(F,), name="view_att")(state.h, views).context
     else:
-      v = views.max(axis=1)
-    return LSTM(self.hidden, name="lstm")(state, jnp.concatenate([v, act, x], -1), mask)
+      v = views.max(axis=1)  # the max of tiled angles is the tiled max: the stored layout holds
+    angles = (F, views.shape[-1] + F) if self.act_angles else (F,)
+    return LSTM(self.hidden, angles, name="lstm")(state, jnp.concatenate([v, act, x], -1), mask)
 
 
 _RouteLSTM = nn.scan(_RouteStep, variable_broadcast="params", split_rngs={"params": False},
@@ -118,13 +122,16 @@ class CreatorModule(nn.Module):
     self.drop = Dropout(c.dropout)
     # Choice (paper silent): the descriptor LSTM starts from the instruction summary and reads the
     # max-pooled panorama, the full action feature and an attended instruction vector at each step.
-    self.route = _RouteLSTM(c.hidden, view_attention=False)
+    self.route = _RouteLSTM(c.hidden, view_attention=False, feat_dim=self.feat_dim,
+                            act_angles=True)
     # Choice: the centred λ reads the visual dims of v_k only (Eq. 11's "embedding of a visual
     # element"); with the angle dims too, it learned to replace every downward view whatever it
     # showed. W3 starts at variance 1/(H·D), so λ starts near 0.5 on 2048-d features.
-    d = self.feat_dim + (ANGLE_FEAT_DIM if self.lambda_logit == "paper" else 0)
-    self.w3 = nn.Dense(d, use_bias=False,
-                       kernel_init=nn.initializers.normal((1.0 / (c.hidden * max(d, 1))) ** 0.5))
+    paper = self.lambda_logit == "paper"
+    d = self.feat_dim + (ANGLE_FEAT_DIM if paper else 0)  # the init's scale: EnvDrop's tiled size
+    self.w3 = Dense(self.feat_dim + (ANGLE_DIM if paper else 0),
+                    angles_out=(self.feat_dim,) if paper else (), use_bias=False,
+                    kernel_init=nn.initializers.normal((1.0 / (c.hidden * max(d, 1))) ** 0.5))
     if self.lambda_logit == "centred":
       self.lam_bias = self.param("lam_bias", nn.initializers.zeros, ())
 
@@ -172,8 +179,9 @@ class DiscriminatorModule(nn.Module):
     c = self.cfg
     self.text = _Instruction(c)
     self.drop = Dropout(c.dropout)
-    self.act_embed = nn.Dense(c.aemb)
-    self.route = _RouteLSTM(c.hidden, view_attention=True)
+    self.act_embed = Dense(c.aemb, angles_in=(0,))
+    self.route = _RouteLSTM(c.hidden, view_attention=True, feat_dim=self.feat_dim,
+                            act_angles=False)
     self.head_hidden = nn.Dense(c.hidden)
     self.head_out = nn.Dense(1)
 
@@ -191,7 +199,7 @@ class DiscriminatorModule(nn.Module):
 
 
 def _dummy_route(feat_dim: int, vocab_size: int):
-  d = feat_dim + ANGLE_FEAT_DIM
+  d = feat_dim + ANGLE_DIM
   tokens = jnp.array([[vocab_size - 1, EOS]], jnp.int32)
   return (jnp.zeros((1, 1, NUM_VIEWS, d)), jnp.zeros((1, 1, d)), jnp.ones((1, 1), bool), tokens,
           tokens != PAD)

@@ -22,8 +22,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from cccjax.constants import ANGLE_FEAT_DIM, NUM_LOW_ACTIONS, NUM_VIEWS
-from cccjax.models.layers import (Critic, Dropout, FeatureDropout, LSTM, LSTMState, ModelConfig,
+from cccjax.constants import ANGLE_DIM, NUM_LOW_ACTIONS, NUM_VIEWS
+from cccjax.models.layers import (Critic, Dense, Dropout, FeatureDropout, LSTM, LSTMState, ModelConfig,
                                   SeqEncoder, SoftDotAttention, check_view_dim, env_drop,
                                   masked_max, reverse_valid, rngs_for)
 
@@ -37,10 +37,10 @@ KINDS = ("envdrop", "rcm", "sf", "seq2seq")
 
 class PanoObs(NamedTuple):
   """What a panoramic follower reads (any object with these attributes works)."""
-  pano: jax.Array  # (B, 36, D) float32, D = F + 128
+  pano: jax.Array  # (B, 36, D) float32, D = F + 4 (visual dims, then the 4 angle values)
   cand: jax.Array  # (B, K+1, D) float32, slot K is STOP (all zeros)
   cand_mask: jax.Array  # (B, K+1) bool, STOP slot always True
-  heading_feat: jax.Array  # (B, 128) float32 angle feature of the absolute heading/elevation
+  heading_feat: jax.Array  # (B, 4) float32 angle feature of the absolute heading/elevation
 
 
 class LowObs(NamedTuple):
@@ -103,7 +103,7 @@ class _FollowerBase(nn.Module):
 
   @property
   def view_dim(self) -> int:
-    return self.feat_dim + ANGLE_FEAT_DIM
+    return self.feat_dim + ANGLE_DIM
 
   def encode(self, tokens: jax.Array, tok_mask: jax.Array, train: bool = False):
     # tokens: (B, L) int32; tok_mask: (B, L) bool -> ctx (B, L, H), ctx_mask (B, L), state
@@ -122,11 +122,12 @@ class EnvDropFollower(_FollowerBase):
     self.text = _TextEncoder(c, bidirectional=True, reverse=False)
     self.drop = Dropout(c.dropout)
     self.feat_drop = FeatureDropout(self.feat_dim, c.feat_dropout)
-    self.act_embed = nn.Dense(c.aemb)
-    self.pano_att = SoftDotAttention()
-    self.lstm = LSTM(c.hidden)
+    F = self.feat_dim  # where the angle values sit in a view feature (layers.Dense)
+    self.act_embed = Dense(c.aemb, angles_in=(0,))
+    self.pano_att = SoftDotAttention(angles=(F,))
+    self.lstm = LSTM(c.hidden, angles_in=(c.aemb + F,))  # reads [heading embedding; view]
     self.text_att = SoftDotAttention(tilde=True)
-    self.cand_att = SoftDotAttention()
+    self.cand_att = SoftDotAttention(angles=(F,))
     self.critic = Critic(c.hidden, c.dropout)
 
   def step(self, state: FollowerState, obs: Any, ctx: jax.Array, ctx_mask: jax.Array,
@@ -157,11 +158,12 @@ class SpeakerFollowerFollower(_FollowerBase):
     # Choice (paper silent): SF had no feature dropout; it gets EnvDrop's (cfg.feat_dropout) so env-drop
     # baselines compare alike across followers; set feat_dropout=0 for the reference.
     self.feat_drop = FeatureDropout(self.feat_dim, c.feat_dropout)
-    self.vis_att = SoftDotAttention(key_dim=c.dot_dim)
-    self.lstm = LSTM(c.hidden)
+    F, D = self.feat_dim, self.view_dim
+    self.vis_att = SoftDotAttention(key_dim=c.dot_dim, angles=(F,))
+    self.lstm = LSTM(c.hidden, angles_in=(F, D + F))  # reads [previous action; view]
     self.text_att = SoftDotAttention(tilde=True)
     self.score_h = nn.Dense(c.dot_dim)
-    self.score_a = nn.Dense(c.dot_dim)
+    self.score_a = Dense(c.dot_dim, angles_in=(F,))
     self.score_out = nn.Dense(1)
     # Choice (paper silent): SF has no critic; an EnvDrop-style one on h1 serves A2C presets.
     self.critic = Critic(c.hidden, c.dropout)
@@ -192,7 +194,7 @@ class Seq2SeqFollower(_FollowerBase):
     self.text = _TextEncoder(c, bidirectional=False, reverse=True)
     self.drop = Dropout(c.dropout)
     self.act_embed = nn.Embed(NUM_LOW_INPUT_ACTIONS, c.low_aemb)
-    self.lstm = LSTM(c.hidden)
+    self.lstm = LSTM(c.hidden, angles_in=(c.low_aemb + self.feat_dim,))  # [action; view]
     self.text_att = SoftDotAttention(tilde=True)
     self.out = nn.Dense(NUM_LOW_ACTIONS)
     self.critic = Critic(c.hidden, c.dropout)
@@ -202,7 +204,7 @@ class Seq2SeqFollower(_FollowerBase):
     det = not train
     check_view_dim(obs.front, self.feat_dim, "front")
     front = obs.front if env_mask is None else env_drop(obs.front, self.feat_dim, env_mask)
-    # Choice (paper silent): the front view keeps its 128 angle dims (A5 read the 2048 visual dims).
+    # Choice (paper silent): the front view keeps its angle dims (A5 read the 2048 visual dims).
     # A5: plain dropout on [action embedding; view]; no separate feature dropout.
     x = jnp.concatenate([self.act_embed(obs.prev_action), front], -1)
     lstm, h1 = self.lstm(state.lstm, self.drop(x, deterministic=det))
@@ -239,7 +241,7 @@ class Follower:
     if self.low_level:
       return LowObs(jnp.zeros((batch, d)), jnp.full((batch,), LOW_START, jnp.int32))
     return PanoObs(jnp.zeros((batch, NUM_VIEWS, d)), jnp.zeros((batch, num_cand, d)),
-                   jnp.ones((batch, num_cand), bool), jnp.zeros((batch, ANGLE_FEAT_DIM)))
+                   jnp.ones((batch, num_cand), bool), jnp.zeros((batch, ANGLE_DIM)))
 
   def init(self, rng: jax.Array):
     tokens = jnp.zeros((1, 2), jnp.int32)

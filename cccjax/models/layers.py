@@ -15,7 +15,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from cccjax.constants import ANGLE_FEAT_DIM
+from cccjax.constants import ANGLE_DIM, ANGLE_FEAT_DIM, ANGLE_REPEATS
 
 # --------------------------------------------------------------------------------------------------
 # Sizes
@@ -71,13 +71,79 @@ def param_count(params) -> int:
 
 
 # --------------------------------------------------------------------------------------------------
-# View features: concat(visual F dims, 128 angle dims)
+# View features: concat(visual F dims, 4 angle values)
+#
+# EnvDrop repeats a view's 4 angle values 32 times (REFERENCE C8). Arrays here carry them once;
+# a layer reading them keeps EnvDrop's parameter shape (one row per copy, the same initialisation)
+# and sums each value's 32 rows before its product: the same function, without materialising,
+# concatenating and multiplying the copies at every rollout step (README, Performance).
+
+_EXTRA = ANGLE_FEAT_DIM - ANGLE_DIM  # nominal minus stored size of one angle block
 
 
 def check_view_dim(x: jax.Array, feat_dim: int, what: str) -> None:
-  if x.shape[-1] != feat_dim + ANGLE_FEAT_DIM:
-    raise ValueError(f"{what}: last dim {x.shape[-1]}, expected feat_dim + {ANGLE_FEAT_DIM} ="
-                     f" {feat_dim + ANGLE_FEAT_DIM}")
+  if x.shape[-1] != feat_dim + ANGLE_DIM:
+    raise ValueError(f"{what}: last dim {x.shape[-1]}, expected feat_dim + {ANGLE_DIM} ="
+                     f" {feat_dim + ANGLE_DIM} (visual dims, then the 4 angle values)")
+
+
+def nominal_size(n: int, angles: tuple[int, ...]) -> int:
+  """The size of an axis of n stored entries with angle blocks at `angles` once each block is
+  tiled to EnvDrop's 128 dims."""
+  return n + _EXTRA * len(angles)
+
+
+def fold_angles(w: jax.Array, angles: tuple[int, ...], axis: int = 0) -> jax.Array:
+  """w with its `axis` in EnvDrop's tiled layout (angle blocks of 128) reduced to the stored one:
+  each block's 32 copies of each of its 4 entries summed. `angles`: the blocks' stored offsets,
+  ascending. x_stored . fold_angles(W) == tile_angles(x_stored) . W."""
+  if not angles:
+    return w
+  w = jnp.moveaxis(w, axis, 0)
+  parts, prev = [], 0
+  for i, c in enumerate(angles):
+    p = c + _EXTRA * i  # where the block starts in the tiled layout
+    block = w[p:p + ANGLE_FEAT_DIM].reshape((ANGLE_REPEATS, ANGLE_DIM) + w.shape[1:])
+    parts += [w[prev:p], block.sum(0)]
+    prev = p + ANGLE_FEAT_DIM
+  parts.append(w[prev:])
+  return jnp.moveaxis(jnp.concatenate(parts, 0), 0, axis)
+
+
+def tile_angles(x: jax.Array, angles: tuple[int, ...]) -> jax.Array:
+  """The last axis of x in EnvDrop's layout: each 4-value angle block at the stored offsets
+  `angles` repeated 32 times (for comparisons and for feeding EnvDrop-shaped code)."""
+  parts, prev = [], 0
+  for c in angles:
+    parts += [x[..., prev:c], jnp.tile(x[..., c:c + ANGLE_DIM], ANGLE_REPEATS)]
+    prev = c + ANGLE_DIM
+  parts.append(x[..., prev:])
+  return jnp.concatenate(parts, -1)
+
+
+class Dense(nn.Module):
+  """nn.Dense (same parameter names, shapes and initialisers) for inputs and/or outputs that hold
+  angle blocks in the stored layout: `angles_in` / `angles_out` are their stored offsets in the
+  input / output. The kernel is EnvDrop's (tiled rows and columns) and is folded for the product,
+  so the output equals nn.Dense's on the tiled input with the tiled output's blocks summed (which
+  is what a dot product with a stored angle block needs)."""
+  features: int  # stored output size
+  angles_in: tuple[int, ...] = ()
+  angles_out: tuple[int, ...] = ()
+  use_bias: bool = True
+  kernel_init: Callable = nn.initializers.lecun_normal()
+  bias_init: Callable = nn.initializers.zeros_init()
+
+  @nn.compact
+  def __call__(self, x: jax.Array) -> jax.Array:
+    shape = (nominal_size(x.shape[-1], self.angles_in), nominal_size(self.features, self.angles_out))
+    kernel = self.param("kernel", self.kernel_init, shape, jnp.float32)
+    kernel = fold_angles(fold_angles(kernel, self.angles_in, 0), self.angles_out, 1)
+    y = jax.lax.dot_general(x, kernel, (((x.ndim - 1,), (0,)), ((), ())))
+    if self.use_bias:
+      y = y + fold_angles(self.param("bias", self.bias_init, (shape[1],), jnp.float32),
+                          self.angles_out)
+    return y
 
 
 def env_drop(x: jax.Array, feat_dim: int, env_mask: jax.Array) -> jax.Array:
@@ -255,6 +321,13 @@ def skip_step(active: jax.Array, body: Callable, carry, x, skipped: Callable):
   return jax.lax.cond(active, body, skipped, carry, x)
 
 
+def _lstm_gates(y: jax.Array, c: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """The new (c, h) from the pre-activations y (..., 4H) in the cell's gate order (i, f, g, o)."""
+  i, f, g, o = jnp.split(y, 4, axis=-1)
+  new_c = jax.nn.sigmoid(f) * c + jax.nn.sigmoid(i) * jnp.tanh(g)
+  return new_c, jax.nn.sigmoid(o) * jnp.tanh(new_c)
+
+
 def run_lstms(weights, states, xs: jax.Array, mask: jax.Array, reverse):
   """Runs D independent LSTMs over one right-padded sequence in a single loop (directions with
   reverse[d] read each row's valid prefix backwards): half the loop steps of one loop per
@@ -279,10 +352,7 @@ def run_lstms(weights, states, xs: jax.Array, mask: jax.Array, reverse):
   def cell(carry, inp):
     c, h = carry
     xw_t, m_t = inp
-    y = jnp.einsum("dbh,dhk->dbk", h, w_h) + bias + xw_t
-    i, f, g, o = jnp.split(y, 4, axis=-1)
-    new_c = jax.nn.sigmoid(f) * c + jax.nn.sigmoid(i) * jnp.tanh(g)
-    new_h = jax.nn.sigmoid(o) * jnp.tanh(new_c)
+    new_c, new_h = _lstm_gates(jnp.einsum("dbh,dhk->dbk", h, w_h) + bias + xw_t, c)
     return (jnp.where(m_t, new_c, c), jnp.where(m_t, new_h, h)), jnp.where(m_t, new_h, 0.0)
 
   # Rematerialised in the backward pass: saving a step's gates costs ~13 (B, H) arrays per step
@@ -300,8 +370,10 @@ def run_lstms(weights, states, xs: jax.Array, mask: jax.Array, reverse):
 
 
 class LSTM(nn.Module):
-  """One LSTM cell, usable one step at a time (`__call__`) or over a padded sequence (`scan`)."""
+  """One LSTM cell, usable one step at a time (`__call__`) or over a padded sequence (`scan`).
+  `angles_in`: stored offsets of angle blocks in its input (see `Dense`)."""
   features: int
+  angles_in: tuple[int, ...] = ()
 
   def setup(self):
     self.cell = nn.OptimizedLSTMCell(self.features)
@@ -309,16 +381,26 @@ class LSTM(nn.Module):
   def __call__(self, state: LSTMState, x: jax.Array,
                mask: jax.Array | None = None) -> tuple[LSTMState, jax.Array]:
     # x: (B, I) float32; mask: (B,) bool or None
-    return _masked_step(self.cell, state, x, mask)
+    if not self.angles_in:
+      return _masked_step(self.cell, state, x, mask)
+    w_in, w_h, b = self.weights(x.shape[-1])
+    new_c, new_h = _lstm_gates(x @ w_in + state.h @ w_h + b, state.c)
+    if mask is None:
+      return LSTMState(new_c, new_h), new_h
+    m = mask[:, None]  # masked rows keep the carry and emit zeros (as _masked_step)
+    return (LSTMState(jnp.where(m, new_c, state.c), jnp.where(m, new_h, state.h)),
+            jnp.where(m, new_h, 0.0))
 
   def weights(self, in_dim: int) -> tuple[jax.Array, jax.Array, jax.Array]:
     """The cell's parameters as W_in (I, 4H), W_h (H, 4H), b (4H,), gates in the cell's order
-    (i, f, g, o); the parameters themselves keep the cell's names and initialisers."""
+    (i, f, g, o), W_in folded for the stored angle blocks (I = in_dim, the stored input size);
+    the parameters themselves keep the cell's names, initialisers and EnvDrop's shapes."""
     if self.is_initializing():  # create them, as a first step would
-      self.cell(tuple(zero_state(1, self.features)), jnp.zeros((1, in_dim), jnp.float32))
+      self.cell(tuple(zero_state(1, self.features)),
+                jnp.zeros((1, nominal_size(in_dim, self.angles_in)), jnp.float32))
     p = self.cell.variables["params"]
     cat = lambda pre, leaf: jnp.concatenate([p[f"{pre}{g}"][leaf] for g in "ifgo"], axis=-1)
-    return cat("i", "kernel"), cat("h", "kernel"), cat("h", "bias")
+    return fold_angles(cat("i", "kernel"), self.angles_in), cat("h", "kernel"), cat("h", "bias")
 
   def scan(self, state: LSTMState, xs: jax.Array, mask: jax.Array,
            reverse: bool = False) -> tuple[LSTMState, jax.Array]:
@@ -337,14 +419,15 @@ class SeqEncoder(nn.Module):
   each sequence's last valid position and the backward pass starts at it."""
   hidden: int
   bidirectional: bool = True
+  angles_in: tuple[int, ...] = ()  # stored offsets of angle blocks in the input (see `Dense`)
 
   def setup(self):
     if self.bidirectional and self.hidden % 2:
       raise ValueError(f"bidirectional encoder needs an even hidden size, got {self.hidden}")
     per_dir = self.hidden // 2 if self.bidirectional else self.hidden
-    self.fwd = LSTM(per_dir)
+    self.fwd = LSTM(per_dir, self.angles_in)
     if self.bidirectional:
-      self.bwd = LSTM(per_dir)
+      self.bwd = LSTM(per_dir, self.angles_in)
 
   def __call__(self, xs: jax.Array, mask: jax.Array) -> Encoded:
     # xs: (B, L, I) float32; mask: (B, L) bool
@@ -405,25 +488,28 @@ class SoftDotAttention(nn.Module):
 
   key_dim: if set, ctx is first projected to key_dim for scoring (the Speaker-Follower visual
   attention, A4); the values are always the raw ctx. tilde: also return tanh(W_out [c; q]).
+  angles: stored offsets of angle blocks in ctx (view features: (F,)); the parameters are those
+  of EnvDrop's tiled ctx (see `Dense`), and the scores and outputs equal its.
   """
   key_dim: int | None = None
   tilde: bool = False
+  angles: tuple[int, ...] = ()
 
   @nn.compact
   def __call__(self, query: jax.Array, ctx: jax.Array,
                mask: jax.Array | None = None) -> Attended:
     # query: (..., Q) float32; ctx: (..., N, C) float32; mask: (..., N) bool or None
     if self.key_dim is None:
-      keys = ctx
+      keys, key_angles = ctx, self.angles
     else:
-      keys = nn.Dense(self.key_dim, name="key")(ctx)
-    target = nn.Dense(keys.shape[-1], use_bias=False, name="w_in")(query)
+      keys, key_angles = Dense(self.key_dim, self.angles, name="key")(ctx), ()
+    target = Dense(keys.shape[-1], angles_out=key_angles, use_bias=False, name="w_in")(query)
     scores = jnp.einsum("...nc,...c->...n", keys, target)
     weights = masked_softmax(scores, mask)
     context = jnp.einsum("...n,...nc->...c", weights, ctx)
     h_tilde = None
     if self.tilde:
-      h_tilde = jnp.tanh(nn.Dense(query.shape[-1], use_bias=False, name="w_out")(
+      h_tilde = jnp.tanh(Dense(query.shape[-1], self.angles, use_bias=False, name="w_out")(
           jnp.concatenate([context, query], -1)))
     return Attended(context, weights, scores, h_tilde)
 

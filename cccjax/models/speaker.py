@@ -14,7 +14,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from cccjax.constants import ANGLE_FEAT_DIM, EOS, NUM_VIEWS, PAD, UNK
+from cccjax.constants import ANGLE_DIM, EOS, NUM_VIEWS, PAD, UNK
 from cccjax.models.layers import (Dropout, FeatureDropout, LSTM, LSTMState, ModelConfig, SeqEncoder,
                                   SoftDotAttention, categorical, check_view_dim, rngs_for,
                                   save_random_bits, sequence_dropout, skip_step, step_keys,
@@ -37,8 +37,9 @@ class SpeakerModule(nn.Module):
     c = self.cfg
     self.drop = Dropout(c.speaker_dropout)
     self.feat_drop = FeatureDropout(self.feat_dim, c.feat_dropout)
-    self.act_enc = SeqEncoder(c.hidden, bidirectional=True)
-    self.view_att = SoftDotAttention(tilde=True)
+    F = self.feat_dim  # where the angle values sit in a view feature (layers.Dense)
+    self.act_enc = SeqEncoder(c.hidden, bidirectional=True, angles_in=(F,))
+    self.view_att = SoftDotAttention(tilde=True, angles=(F,))
     self.post_enc = SeqEncoder(c.hidden, bidirectional=True)
     self.embed = nn.Embed(c.vocab_size, c.wemb)
     self.dec_lstm = LSTM(c.hidden)
@@ -149,7 +150,7 @@ class Speaker:
     return self.module.cfg.bos
 
   def init(self, rng: jax.Array):
-    d = self.module.feat_dim + ANGLE_FEAT_DIM
+    d = self.module.feat_dim + ANGLE_DIM
     tokens = jnp.array([[self.bos, EOS]], jnp.int32)
     return self.module.init(rng, jnp.zeros((1, 1, NUM_VIEWS, d)), jnp.zeros((1, 1, d)),
                             jnp.ones((1, 1), bool), tokens, tokens != PAD, method=_init_all)
