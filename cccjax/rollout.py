@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from cccjax import sim
 from cccjax.constants import LOW_STOP, NUM_VIEWS
 from cccjax.models.follower import LOW_START, Follower, LowObs
-from cccjax.models.layers import categorical, save_random_bits, skip_step, step_keys
+from cccjax.models.layers import argmax, categorical, save_random_bits, skip_step, step_keys
 
 MODES = ("teacher", "sample", "greedy")
 
@@ -175,7 +175,7 @@ def _follow(follower, params, world, batch, tokens, tok_mask, key, mode, horizon
     elif mode == "sample":
       action = categorical(keys[1], logp_all)
     else:
-      action = jnp.argmax(logp_all, axis=-1)
+      action = argmax(logp_all)
     action = action.astype(jnp.int32)
     running = ~st.stopped
     if low:

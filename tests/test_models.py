@@ -12,7 +12,7 @@ from conftest import FAST_COMPILE  # tiny graphs: XLA:CPU's optimisation time is
 from cccjax.constants import ANGLE_DIM, EOS, NUM_LOW_ACTIONS, NUM_VIEWS, PAD, UNK
 from cccjax.models import (LowObs, PanoObs, make_creator, make_discriminator, make_follower,
                            make_speaker, mix, model_config, rebuild_action, record_action)
-from cccjax.models.layers import (LSTM, Dense, Dropout, LSTMState, SeqEncoder, SoftDotAttention,
+from cccjax.models.layers import (LSTM, Dense, Dropout, argmax, LSTMState, SeqEncoder, SoftDotAttention,
                                   categorical, keep_mask, masked_max, masked_softmax, reverse_valid,
                                   rngs_for, sequence_keep_mask, tile_angles, zero_state)
 
@@ -219,6 +219,13 @@ def test_dropout_masks():
   for t in range(9):
     np.testing.assert_array_equal(np.asarray(at(t))[:, 0], seq[:, t])
   assert (seq[:, 0] != seq[:, 1]).mean() > 0.3
+
+
+def test_argmax_is_jnp_argmax_ties_and_masks_included():
+  x = jax.random.randint(jax.random.key(0), (64, 37), 0, 5).astype(jnp.float32)  # many ties
+  x = jnp.where(jax.random.bernoulli(jax.random.key(1), 0.3, x.shape), -jnp.inf, x)
+  np.testing.assert_array_equal(fast_jit(argmax)(x), jnp.argmax(x, axis=-1))
+  np.testing.assert_array_equal(argmax(jnp.zeros((2, 3, 4))), jnp.zeros((2, 3), jnp.int32))
 
 
 def test_categorical_samples_the_softmax():

@@ -216,13 +216,23 @@ def sequence_keep_mask(key: jax.Array, shape: tuple[int, int, int], keep: float,
   return bits < _threshold(keep)
 
 
+def argmax(x: jax.Array) -> jax.Array:
+  """jnp.argmax over the last axis (the first index of the maximum) as two plain reductions, a
+  max and a min over the indices where it is reached: XLA:CPU runs argmax's variadic (value,
+  index) reduce 3-6 times slower (the speaker's sampling at every decoding step, README,
+  Performance). Not for NaNs (a row with one gives the axis's length)."""
+  iota = jax.lax.broadcasted_iota(jnp.int32, x.shape, x.ndim - 1)
+  top = jnp.max(x, axis=-1, keepdims=True)
+  return jnp.min(jnp.where(x == top, iota, x.shape[-1]), axis=-1)
+
+
 def categorical(key: jax.Array, logits: jax.Array) -> jax.Array:
   """A sample of the last axis's softmax(logits) (entries at -inf never), as
   jax.random.categorical by the Gumbel-max trick, with keep_mask's hash bits for the noise:
   the speaker samples a (B, V) draw at every decoding step, and XLA:CPU's generator spent
   3-12 ns per element on it (README, Performance). 24 bits of uniform, open interval."""
   u = ((_hash_bits(key, logits.shape) >> 8).astype(jnp.float32) + 0.5) * (2.0 ** -24)
-  return jnp.argmax(logits - jnp.log(-jnp.log(u)), axis=-1)
+  return argmax(logits - jnp.log(-jnp.log(u)))
 
 
 def sequence_dropout(x: jax.Array, key: jax.Array, rate: float, position: jax.Array | int = 0,

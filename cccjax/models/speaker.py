@@ -16,7 +16,7 @@ import jax.numpy as jnp
 
 from cccjax.constants import ANGLE_DIM, EOS, NUM_VIEWS, PAD, UNK
 from cccjax.models.layers import (Dropout, FeatureDropout, LSTM, LSTMState, ModelConfig, SeqEncoder,
-                                  SoftDotAttention, categorical, check_view_dim, rngs_for,
+                                  SoftDotAttention, argmax, categorical, check_view_dim, rngs_for,
                                   save_random_bits, sequence_dropout, skip_step, step_keys,
                                   zero_state)
 
@@ -206,7 +206,7 @@ class Speaker:
       lstm, logits = self.module.apply(params, lstm, prev, memory, mem_mask, drop_keys, t,
                                        first_row, method="decode_step")
       logp_all = jax.nn.log_softmax(jnp.where(banned, -jnp.inf, logits), axis=-1)
-      tok = jnp.argmax(logp_all, axis=-1) if greedy else categorical(key, logp_all)
+      tok = argmax(logp_all) if greedy else categorical(key, logp_all)
       tok = tok.astype(jnp.int32)
       valid = ~done
       logp = jnp.take_along_axis(logp_all, tok[:, None], axis=-1)[:, 0]
