@@ -13,14 +13,14 @@ import types
 import typing
 from typing import Any, Callable, Mapping
 
-from cccjax.constants import BT_SPEAKERS, CREATOR_MIXES, LAMBDA_LOGITS
+from cccjax.constants import ADV_FORMS, BT_SPEAKERS, CREATOR_MIXES, LAMBDA_LOGITS
 
 FOLLOWERS = ("seq2seq", "sf", "rcm")
 SCALES = ("smoke", "cpu", "lowres", "paper")
 
 
 _CHOICES = dict(disc_loss=("bce", "difference"), creator_logit=LAMBDA_LOGITS, creator_mix=CREATOR_MIXES,
-                bt_speaker=BT_SPEAKERS,
+                bt_speaker=BT_SPEAKERS, adv_form=ADV_FORMS,
                 prng_impl=("rbg", "threefry2x32", "unsafe_rbg"), instructions=("paired", "unrelated"),
                 follower=FOLLOWERS, scale=SCALES)
 
@@ -176,6 +176,7 @@ class Config:
   # follower's IL on Ē outpushed it on every view and λ drifted towards keep-everything.
   w_l2: float = 2.5
   w_adv: float = 1.0
+  adv_form: str = "minimax"  # or "nonsaturating": -log d(V̄) (losses.creator_adv)
   creator_logit: str = "centred"  # or "paper": λ's logit as Eq. 11 writes it (models/creator.py)
   creator_mix: str = "convex"  # or "norm": each mixed view keeps the interpolated norm (creator.mix)
   w_disc: float = 1.0

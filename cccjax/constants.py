@@ -29,6 +29,8 @@ LAMBDA_LOGITS = ("centred", "paper")
 CREATOR_MIXES = ("convex", "norm")
 # BT's speaker while it labels paths: frozen (EnvDrop) or still trained on the labelled data (NLL).
 BT_SPEAKERS = ("frozen", "nll")
+# The creator's L_adv: the paper's log(1 - d(V̄)) or the non-saturating -log d(V̄) (losses.py).
+ADV_FORMS = ("minimax", "nonsaturating")
 
 # Vocabulary specials: PAD/UNK/EOS are the first lines of the R2R vocab files; BOS is appended.
 PAD = 0

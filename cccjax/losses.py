@@ -115,9 +115,16 @@ def creator_l2(lam, lam_mask):
   return jnp.sqrt(sq / n + _EPS)
 
 
-def creator_adv(d_cf):
-  """L_adv = log(1 - d(V̄, X, A)): minimising it makes V̄ look compatible with (X, A)."""
-  return jnp.log(1.0 - d_cf + _EPS)
+def creator_adv(logit_cf, form: str = "minimax"):
+  """L_adv from the discriminator's logit on (V̄, X, A); minimising it makes V̄ look compatible
+  with (X, A). "minimax": log(1 - d), as Eq. 12 (its gradient vanishes once d(V̄) -> 0, when the
+  discriminator wins); "nonsaturating": -log d, the same fixed point with its largest gradient
+  there (Goodfellow et al.'s GAN generator loss)."""
+  if form == "minimax":
+    return jnp.log(1.0 - jax.nn.sigmoid(logit_cf) + _EPS)
+  if form == "nonsaturating":
+    return jax.nn.softplus(-logit_cf)
+  raise ValueError(f"unknown L_adv form {form!r}; expected 'minimax' or 'nonsaturating'")
 
 
 def discriminator_loss(logit_cf, logit_real, form: str = "bce"):

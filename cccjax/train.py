@@ -284,10 +284,10 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
         sg = jax.lax.stop_gradient
         d_real = d(params["discriminator"], route.pano, route.act)
         d_cf = d(params["discriminator"], sg(cf_pano), sg(cf_act))  # d's loss: not the creator's
-        d_fool = jax.nn.sigmoid(d(sg(params["discriminator"]), cf_pano, cf_act))  # not d's
+        d_fool = d(sg(params["discriminator"]), cf_pano, cf_act)  # a logit; not d's loss
         aux.update(d_real=jax.nn.sigmoid(d_real).mean(), d_cf=jax.nn.sigmoid(d_cf).mean())
         aux["disc"] = losses.discriminator_loss(d_cf, d_real, cfg.disc_loss)
-        aux["creator_adv"] = losses.creator_adv(d_fool).mean()
+        aux["creator_adv"] = losses.creator_adv(d_fool, cfg.adv_form).mean()
         creator_loss += cfg.w_adv * aux["creator_adv"]
         total += cfg.w_disc * aux["disc"]
       total += creator_loss

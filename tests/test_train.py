@@ -451,6 +451,19 @@ def test_bt_speaker_nll_keeps_training_the_speaker_on_labels_only(setup):
                g_bt["speaker"], g_base["speaker"])
 
 
+def test_creator_adv_forms_push_d_up_and_only_the_nonsaturating_one_when_d_has_won():
+  logits = jnp.array([-12.0, 0.0, 3.0])  # d(V̄) about 6e-6 (the discriminator has won), 0.5, 0.95
+  for form in ("minimax", "nonsaturating"):
+    g = jax.grad(lambda l: losses.creator_adv(l, form).sum())(logits)
+    assert (g < 0).all(), form  # descent raises d(V̄)
+  g_mm = jax.grad(lambda l: losses.creator_adv(l, "minimax").sum())(logits)
+  g_ns = jax.grad(lambda l: losses.creator_adv(l, "nonsaturating").sum())(logits)
+  assert abs(float(g_mm[0])) < 1e-4 and abs(float(g_ns[0]) + 1.0) < 1e-4
+  np.testing.assert_allclose(losses.creator_adv(logits[1:2], "minimax"), [np.log(0.5)], rtol=1e-5)
+  with pytest.raises(ValueError, match="unknown L_adv form"):
+    losses.creator_adv(logits, "hinge")
+
+
 def test_discriminator_loss_forms_order_real_above_counterfactual():
   real, cf = jnp.array([2.0, 1.0]), jnp.array([-1.0, 0.5])
   for form in ("bce", "difference"):
