@@ -184,7 +184,7 @@ class Config:
   clip_norm: float = 40.0
   env_dropout: float = 0.4  # BT environmental dropout (REFERENCE B3)
   # BT's speaker after pretraining: "frozen" as EnvDrop, whose speaker was trained to convergence
-  # first; "nll": it keeps its NLL on the labelled batch (never a gradient from the paths it labels),
+  # first; "nll": it keeps its NLL on the labelled batch (no gradient from the paths it labels),
   # for budgets where pretraining stops before the speaker has converged (README, low-resource).
   bt_speaker: str = "frozen"
   baseline_momentum: float = 0.9

@@ -16,9 +16,9 @@ LEVEL_ROW = 1
 # Horizontal half field of view of a view (vfov 60, 640x480): neighbours within it are navigable.
 HALF_HFOV = math.radians(40.0)
 
-# A view's angles: [sin h, cos h, sin e, cos e]. EnvDrop feeds them repeated 32 times (REFERENCE C8);
-# here arrays carry the 4 values once and each layer that reads them sums its 32 copies of every
-# weight row: the same function of the same parameters, on a third of the data (models/layers.py).
+# A view's angles: [sin h, cos h, sin e, cos e]. EnvDrop feeds them repeated 32 times (REFERENCE
+# C8); here arrays carry the 4 values once, and each layer that reads them sums its 32 copies of
+# every weight row: the same function of the same parameters (models/layers.py: `Dense`).
 ANGLE_DIM = 4
 ANGLE_FEAT_DIM = 128  # the tiled size the parameters are shaped for
 ANGLE_REPEATS = ANGLE_FEAT_DIM // ANGLE_DIM

@@ -17,9 +17,10 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from cccjax.constants import ANGLE_DIM, ANGLE_FEAT_DIM, CREATOR_MIXES, EOS, LAMBDA_LOGITS, NUM_VIEWS, PAD
-from cccjax.models.layers import (Dense, Dropout, LSTM, LSTMState, ModelConfig, SeqEncoder, SoftDotAttention,
-                                  check_view_dim, masked_max, rngs_for)
+from cccjax.constants import (ANGLE_DIM, ANGLE_FEAT_DIM, CREATOR_MIXES, EOS, LAMBDA_LOGITS,
+                              NUM_VIEWS, PAD)
+from cccjax.models.layers import (Dense, Dropout, LSTM, LSTMState, ModelConfig, SeqEncoder,
+                                  SoftDotAttention, check_view_dim, masked_max, rngs_for)
 
 
 class _RouteStep(nn.Module):
@@ -40,7 +41,7 @@ class _RouteStep(nn.Module):
     if self.view_attention:
       v = SoftDotAttention(angles=(F,), name="view_att")(state.h, views).context
     else:
-      v = views.max(axis=1)  # the max of tiled angles is the tiled max: the stored layout holds
+      v = views.max(axis=1)  # max-pooling commutes with tiling: stored angles stay valid
     angles = (F, views.shape[-1] + F) if self.act_angles else (F,)
     return LSTM(self.hidden, angles, name="lstm")(state, jnp.concatenate([v, act, x], -1), mask)
 
