@@ -153,6 +153,11 @@ def _sample(spk, params, memory, mem_mask, key, max_len: int, first_row: int = 0
                     first_row=first_row)
 
 
+def speaker_frozen(cfg: Config, method: Method) -> bool:
+  """BT's speaker keeps its parameters (no NLL) under `method` (cfg.bt_speaker)."""
+  return method.bt and cfg.bt_speaker == "frozen"
+
+
 def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
   """loss(params, world, baselines, labeled, unlabeled, key) -> (scalar, aux)."""
   fol, spk, cre, dis = agents.follower, agents.speaker, agents.creator, agents.discriminator
@@ -192,7 +197,7 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
         out.update(rl_metrics)
       if method.cycle_x:
         routes.append(rollout.rollout_route(world, lab, ro_s, s.route_len, scene))
-    bt_frozen = method.bt and cfg.bt_speaker == "frozen"  # `method` may be the pretraining one
+    bt_frozen = speaker_frozen(cfg, method)  # `method`, not cfg.method: it may be pretraining's
     n = len(routes) if not bt_frozen or method.cycle_x else 0  # a frozen speaker: no NLL
     if Bu:
       routes.append(rollout.route_of_batch(world, unl))
@@ -366,7 +371,7 @@ def make_train_step(cfg: Config, agents: Agents, method: Method | None = None,
   mesh = parallel.make_mesh() if mesh is None else mesh
   loss = make_loss(cfg, agents, method)
   opt = make_optimizer(cfg)
-  frozen = ("speaker",) if method.bt and cfg.bt_speaker == "frozen" else ()
+  frozen = ("speaker",) if speaker_frozen(cfg, method) else ()
 
   def train_step(world: sim.World, state: TrainState, labeled: dict, unlabeled: dict):
     key = jax.random.fold_in(state.key, state.step)

@@ -294,10 +294,8 @@ def zero_state(batch: int, features: int) -> LSTMState:
   return LSTMState(z, z)
 
 
-def _masked_step(cell: nn.Module, state: LSTMState, x: jax.Array,
+def _keep_masked(state: LSTMState, new: LSTMState, out: jax.Array,
                  mask: jax.Array | None) -> tuple[LSTMState, jax.Array]:
-  (c, h), out = cell(tuple(state), x)
-  new = LSTMState(c, h)
   if mask is None:
     return new, out
   # Masked positions keep the old carry and emit zeros, so padding never leaks into valid outputs.
@@ -391,15 +389,14 @@ class LSTM(nn.Module):
   def __call__(self, state: LSTMState, x: jax.Array,
                mask: jax.Array | None = None) -> tuple[LSTMState, jax.Array]:
     # x: (B, I) float32; mask: (B,) bool or None
-    if not self.angles_in:
-      return _masked_step(self.cell, state, x, mask)
-    w_in, w_h, b = self.weights(x.shape[-1])
-    new_c, new_h = _lstm_gates(x @ w_in + state.h @ w_h + b, state.c)
-    if mask is None:
-      return LSTMState(new_c, new_h), new_h
-    m = mask[:, None]  # masked rows keep the carry and emit zeros (as _masked_step)
-    return (LSTMState(jnp.where(m, new_c, state.c), jnp.where(m, new_h, state.h)),
-            jnp.where(m, new_h, 0.0))
+    if self.angles_in:  # the folded input kernel: the cell's own call would want tiled inputs
+      w_in, w_h, b = self.weights(x.shape[-1])
+      new = LSTMState(*_lstm_gates(x @ w_in + state.h @ w_h + b, state.c))
+      out = new.h
+    else:
+      (c, h), out = self.cell(tuple(state), x)
+      new = LSTMState(c, h)
+    return _keep_masked(state, new, out, mask)
 
   def weights(self, in_dim: int) -> tuple[jax.Array, jax.Array, jax.Array]:
     """The cell's parameters as W_in (I, 4H), W_h (H, 4H), b (4H,), gates in the cell's order
