@@ -33,9 +33,11 @@ _FRACTION: _Bound = ("a number in [0, 1)", lambda v: 0 <= v < 1)
 _BOUNDS: dict[str, _Bound] = dict(
     # numpy's generators take non-negative seeds and jax keys 32-bit ones.
     seed=("an integer in [0, 2**31)", lambda v: 0 <= v < 2**31),
-    steps=_AT_LEAST_1, batch=_AT_LEAST_1, lr=_POSITIVE, clip_norm=_POSITIVE,
+    steps=_AT_LEAST_1, batch=_AT_LEAST_1, unlabeled_batch=_AT_LEAST_1, path_min_edges=_AT_LEAST_1,
+    path_max_edges=_AT_LEAST_1, lr=_POSITIVE, clip_norm=_POSITIVE,
     il_weight=_NON_NEGATIVE, il_weight_aug=_NON_NEGATIVE, w_cycle=_NON_NEGATIVE,
     w_cf_task=_NON_NEGATIVE, w_l2=_NON_NEGATIVE, w_adv=_NON_NEGATIVE, w_disc=_NON_NEGATIVE,
+    w_aps=_NON_NEGATIVE,
     env_dropout=_FRACTION, baseline_momentum=_FRACTION)
 
 
@@ -93,6 +95,7 @@ class Method:
   creator_l2: bool = True  # L_ℓ2 in the creator loss (Eq. 12)
   creator_adv: bool = True  # L_adv in the creator loss (and a discriminator to fool)
   bt: bool = False  # back-translation: a frozen speaker labels sampled paths (REFERENCE B3)
+  aps: bool = False  # adversarial path sampling: the frozen speaker labels π_APS's paths (B6)
 
   def __post_init__(self):
     _check_fields(self, {}, "method field")
@@ -104,11 +107,13 @@ class Method:
 
 BASE = Method("base")
 BT = Method("bt", bt=True)
+APS = Method("aps", aps=True)
 CCC = Method("ccc", cycle_a=True, cycle_x=True, cycle_u=True, counterfactual=True, cf_cycle=True)
 
 METHODS: dict[str, Method] = {
     "base": BASE,
     "bt": BT,
+    "aps": APS,
     "ccc": CCC,
     # Table 4: cycle-consistent learning alone.
     "cyc_a": Method("cyc_a", cycle_a=True),
@@ -166,7 +171,11 @@ class Config:
   seed: int = 0
   steps: int | None = None  # None: the scale's
   batch: int | None = None
+  unlabeled_batch: int | None = None
   lr: float | None = None
+  # Unlabeled paths (cycle_u, BT, APS): shortest paths of this many edges, R2R's range (B6).
+  path_min_edges: int = 4
+  path_max_edges: int = 6
   # Loss weights. Choice (paper silent): 1 for every cycle and counterfactual term.
   il_weight: float = 1.0  # rcm (IL + RL) uses 0.2 as EnvDrop (REFERENCE B1)
   il_weight_aug: float = 1.0  # BT augmentation (EnvDrop: 0.6 with rcm)
@@ -183,10 +192,13 @@ class Config:
   disc_loss: str = "bce"  # or "difference": the paper's d(V̄) - d(V) as written (losses.py)
   clip_norm: float = 40.0
   env_dropout: float = 0.4  # BT environmental dropout (REFERENCE B3)
-  # BT's speaker after pretraining: "frozen" as EnvDrop, whose speaker was trained to convergence
-  # first; "nll": it keeps its NLL on the labelled batch (no gradient from the paths it labels),
-  # for budgets where pretraining stops before the speaker has converged (README, low-resource).
+  # BT's and APS's speaker after pretraining: "frozen" as EnvDrop, whose speaker was trained to
+  # convergence first; "nll": it keeps its NLL on the labelled batch (no gradient from the paths
+  # it labels), for budgets where pretraining stops before the speaker has converged (README).
   bt_speaker: str = "frozen"
+  # Choice (APS paper silent on its scale): L_APS weighted 1, the sampler trained by Adam at the
+  # scale's learning rate as the other agents.
+  w_aps: float = 1.0
   baseline_momentum: float = 0.9
   # Choice: the RBG generator for every key. Dropout masks are drawn at every decoder step and
   # threefry's loops dominate CPU compile and run time (REFERENCE H); RBG is one XLA op.
@@ -197,6 +209,9 @@ class Config:
 
   def __post_init__(self):
     _check_fields(self, _BOUNDS, "config field")
+    if self.path_min_edges > self.path_max_edges:
+      raise ConfigError("config field", "path_min_edges", self.path_min_edges,
+                        f"at most path_max_edges ({self.path_max_edges})")
 
   @property
   def rl(self) -> bool:
@@ -213,6 +228,10 @@ class Config:
   @property
   def batch_size(self) -> int:
     return self.batch if self.batch is not None else self.s.batch
+
+  @property
+  def unlabeled_batch_size(self) -> int:
+    return self.unlabeled_batch if self.unlabeled_batch is not None else self.s.unlabeled_batch
 
   @property
   def learning_rate(self) -> float:
@@ -240,6 +259,7 @@ PRESETS: dict[str, tuple[str, str, str]] = {}
 for _f, _title in (("seq2seq", "Seq2Seq"), ("sf", "Speaker-Follower"), ("rcm", "RCM")):
   PRESETS[f"{_f}_base"] = (_f, "base", f"Table 1: {_title}")
   PRESETS[f"{_f}_bt"] = (_f, "bt", f"Table 1: {_title} + BT")
+  PRESETS[f"{_f}_aps"] = (_f, "aps", f"Table 1: {_title} + APS")
   PRESETS[f"{_f}_ccc"] = (_f, "ccc", f"Table 1: {_title} + CCC" +
                           ("; Table 4: full model; Table 5: L_l2 + L_adv" if _f == "sf" else ""))
 PRESETS.update({
@@ -252,7 +272,7 @@ PRESETS.update({
     "sf_creator_l2": ("sf", "creator_l2", "Supp. Table 5: creator with L_l2 only"),
     "sf_creator_adv": ("sf", "creator_adv", "Supp. Table 5: creator with L_adv only"),
 })
-TABLE1 = tuple(f"{f}_{m}" for f in ("seq2seq", "sf", "rcm") for m in ("base", "bt", "ccc"))
+TABLE1 = tuple(f"{f}_{m}" for f in ("seq2seq", "sf", "rcm") for m in ("base", "bt", "aps", "ccc"))
 TABLE4 = ("sf_base", "sf_cyc_a", "sf_cyc_x", "sf_cyc_ax", "sf_cyc_axu", "sf_cf_noref", "sf_cf_ref",
           "sf_ccc")
 

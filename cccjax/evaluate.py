@@ -11,9 +11,10 @@ import functools
 from typing import Callable
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
-from cccjax import baselines, metrics, rollout, sim, text_metrics, xla
+from cccjax import baselines, losses, metrics, rollout, sim, text_metrics, xla
 from cccjax.constants import LEVEL_ROW, NUM_HEADINGS, PAD, VIEW_STEP
 from cccjax.data.r2r import Episodes
 from cccjax.data.vocab import Vocab
@@ -175,3 +176,44 @@ def keep_scores(lam: np.ndarray, mask: np.ndarray, truth: list[list[list[int]]])
   auc = (ranks[:len(pos)].sum() - len(pos) * (len(pos) + 1) / 2) / (len(pos) * len(neg))
   return dict(keep_landmark=float(pos.mean()), keep_other=float(neg.mean()), auc=float(auc),
               n_landmark_views=int(len(pos)))
+
+
+# ---------------------------------------------------------------------------------------------
+# Path sampler (APS)
+
+
+def make_aps_check(agents, teacher_horizon: int | None = None) -> Callable:
+  """(params, world, batch, key) -> dict of (B,) arrays: the follower's loss (teacher-forced CE
+  summed over steps) on π_APS's path from each episode's start (`sampled`) and on the episode's
+  own shortest path of the same length (`shortest`), both labelled by the speaker's greedy
+  decoding, and the sampled paths' moves and target moves. Evaluation mode: no dropout, so
+  only the sampler's draw (`key`) is random. An adversarial sampler has sampled > shortest."""
+  fol, spk = agents.follower, agents.speaker
+
+  @functools.partial(jax.jit, compiler_options=xla.compiler_options())
+  def run(params, world: sim.World, batch: dict, key):
+    paths = rollout.sample_paths(agents.sampler, params["sampler"], world, batch, key, False)
+    both = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), batch,
+                        rollout.path_episodes(batch, paths))
+    route = rollout.route_of_batch(world, both)
+    mem, mask = spk.encode(params["speaker"], route.pano, route.act, route.mask)
+    dec = spk.greedy(params["speaker"], mem, mask, both["tokens"].shape[1])
+    ro = rollout.follow(fol, params["follower"], world, both, dec.tokens, dec.tok_mask,
+                        jax.random.key(0), "teacher", teacher_horizon or both["path"].shape[1],
+                        train=False)
+    loss = losses.il_per_episode(ro)
+    B = batch["scan"].shape[0]
+    return dict(shortest=loss[:B], sampled=loss[B:], moves=paths.length - 1,
+                target=jnp.asarray(batch["path_len"]) - 1)
+
+  return run
+
+
+def aps_summary(out: dict) -> dict:
+  """Means of `make_aps_check`'s output; `gap` = sampled - shortest over the pairs whose
+  sampled path reached its target length (same start, same number of edges)."""
+  full = out["moves"] == out["target"]
+  gap = out["sampled"][full] - out["shortest"][full]
+  return dict(sampled=float(out["sampled"].mean()), shortest=float(out["shortest"].mean()),
+              full_length=float(full.mean()), gap=float(gap.mean()) if full.any() else None,
+              moves=float(out["moves"].mean()))

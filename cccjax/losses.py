@@ -21,6 +21,19 @@ def il_loss(ro: Rollout) -> jax.Array:
   return -jnp.sum(ro.logp * ro.mask) / ro.logp.shape[1]
 
 
+def il_per_episode(ro: Rollout) -> jax.Array:
+  """(B,) each episode's teacher-forced CE summed over its steps (il_loss's terms)."""
+  return -jnp.sum(ro.logp * ro.mask, axis=0)
+
+
+def aps_loss(logp, mask, reward, baseline) -> jax.Array:
+  """L_APS's score-function loss (REFERENCE B6): -Σ_t log p(a_t) (R - b), averaged over paths,
+  so that minimising it makes paths with a high follower loss R more likely.
+  logp, mask: (T, B) the sampler's moves; reward: (B,) without gradient; baseline: ()."""
+  advantage = jax.lax.stop_gradient(reward - baseline)
+  return -jnp.mean(jnp.sum(logp * mask, axis=0) * advantage)
+
+
 def a2c_loss(ro: Rollout, gamma: float = 0.9, critic_weight: float = 0.5,
              entropy_weight: float = 0.01) -> tuple[jax.Array, dict]:
   """A2C on a sampled rollout (REFERENCE B1), normalised by the number of valid steps."""

@@ -19,6 +19,7 @@ from cccjax import sim
 from cccjax.constants import LOW_STOP, NUM_VIEWS
 from cccjax.models.follower import LOW_START, Follower, LowObs
 from cccjax.models.layers import argmax, categorical, save_random_bits, skip_step, step_keys
+from cccjax.models.sampler import PathSampler
 
 MODES = ("teacher", "sample", "greedy")
 
@@ -224,6 +225,107 @@ def _follow(follower, params, world, batch, tokens, tok_mask, key, mode, horizon
   return Rollout(action=action, logp=logp, entropy=ent, value=value, reward=reward, mask=mask,
                  nodes=cat(st0.node, nodes), views=cat(st0.view, views),
                  valid=cat(jnp.ones((B,), bool), valid), last_value=last_value, final=final)
+
+
+class SampledPaths(NamedTuple):
+  """Paths drawn by the path sampler π_APS, batch-major nodes and time-major moves."""
+  nodes: jax.Array  # (B, T + 1) int32 viewpoints, padded with the last one
+  length: jax.Array  # (B,) int32 viewpoints on the path (moves + 1)
+  logp: jax.Array  # (T, B) log-probability of each move taken
+  mask: jax.Array  # (T, B) bool a move was taken at this step
+
+
+def teacher_extensions(graphs, scan, prefix, t, cand):
+  """(B, K) bool: candidate viewpoints `cand` (B, K) whose addition to the path `prefix[:, :t+1]`
+  (B, T+1) leaves a path that the simulator's teacher (`sim.teacher_action`, next hops towards
+  the path's end) walks exactly from its start: every w_i on it must have w_{i+1} as its next hop
+  towards the candidate. Such a path is a shortest path; a visited viewpoint never qualifies."""
+  K = graphs.num_slots
+  s = scan[:, None, None]
+  hop = graphs.next_hop[s, prefix[:, None, :], cand[:, :, None]]  # (B, K, T+1) slots
+  to = graphs.nbr[s, prefix[:, None, :], jnp.minimum(hop, K - 1)]
+  i = jnp.arange(prefix.shape[1])
+  succ = jnp.where(i[None, None] == t, cand[:, :, None], jnp.roll(prefix, -1, axis=1)[:, None, :])
+  ok = (hop < K) & (to == succ)
+  return jnp.all(ok | (i > t)[None, None], axis=-1)
+
+
+def moves_left(graphs, scan, start, steps: int, tol: float = 1e-3):
+  """(B, N) int32: the most moves a shortest path from `start` can still make from each
+  viewpoint, capped at `steps`: `steps` rounds of relaxation over the shortest-path DAG of each
+  start (an edge u -> v lies on a shortest path from s when d(s, u) + d(u, v) = d(s, v))."""
+  B, N = scan.shape[0], graphs.nbr.shape[1]
+  s, u = scan[:, None, None], jnp.arange(N)[None, :, None]
+  nbr = graphs.nbr[s, u, jnp.arange(graphs.num_slots)]  # (B, N, K)
+  d_start = graphs.dist[scan, start]  # (B, N)
+  d_nbr = jnp.take_along_axis(d_start[:, :, None], nbr.reshape(B, -1, 1), 1).reshape(nbr.shape)
+  dag = graphs.nbr_mask[s, u, jnp.arange(graphs.num_slots)] & (
+      jnp.abs(d_start[:, :, None] + graphs.dist[s, u, nbr] - d_nbr) <= tol)
+
+  def relax(_, left):
+    after = jnp.take_along_axis(left, nbr.reshape(B, -1), 1).reshape(nbr.shape)
+    return jnp.max(jnp.where(dag, after + 1, 0), axis=-1)
+
+  # A loop, not unrolled: XLA fused unrolled rounds into one gather chain, K^steps work.
+  return jax.lax.fori_loop(0, steps, relax, jnp.zeros((B, N), jnp.int32))
+
+
+def sample_paths(sampler: PathSampler, params, world: sim.World, batch: dict, key,
+                 train: bool = True, python_loop: bool = False,
+                 early_exit: bool = True) -> SampledPaths:
+  """π_APS's paths from each episode's start and heading, of `batch["path_len"] - 1` moves (the
+  unlabeled sampler's lengths, REFERENCE B6): at each step the sampler picks among the
+  neighbours that keep the path one the teacher walks (`teacher_extensions`), so a follower
+  taught on the path is taught this very path, and from which a shortest path can still reach
+  the length (`moves_left`). Where shortest paths tie (a grid-like synthetic house) the two rules
+  can disagree and a path end early (on the R2R graphs, 1 path in 512 measured did)."""
+  with jax.named_scope("sample_paths"):
+    g = world.graphs
+    K = g.num_slots
+    target = jnp.asarray(batch["path_len"], jnp.int32) - 1
+    T = batch["path"].shape[1] - 1
+    st0 = sim.reset(world, batch["scan"], batch["start"], batch["heading"], batch["start"])
+    B = st0.node.shape[0]
+    prefix0 = jnp.broadcast_to(st0.node[:, None], (B, T + 1))
+    left = moves_left(g, st0.scan, st0.node, T)
+
+    def body(carry, xs):
+      (st, ss, prefix), (keys, t) = carry, xs
+      obs = sim.observe(world, st)
+      cand = g.nbr[st.scan, st.node]
+      allowed = (g.nbr_mask[st.scan, st.node] & teacher_extensions(g, st.scan, prefix, t, cand)
+                 & (jnp.take_along_axis(left, cand, 1) >= target[:, None] - t - 1))
+      some = allowed.any(-1)
+      running = ~st.stopped & (t < target) & some
+      mask = jnp.concatenate([allowed, ~some[:, None]], -1)  # STOP only where no move is left
+      ss, logits = sampler.step(params, ss, obs._replace(cand_mask=mask), keys[0], train)
+      logp_all = jax.nn.log_softmax(jnp.where(mask, logits, -jnp.inf), axis=-1)
+      action = jnp.where(running, categorical(keys[1], logp_all), K).astype(jnp.int32)
+      logp = jnp.where(running, jnp.take_along_axis(logp_all, action[:, None], 1)[:, 0], 0.0)
+      new = sim.step(world, st, action)
+      prefix = jax.lax.dynamic_update_slice(prefix, new.node[:, None], (0, t + 1))
+      return (new, sampler.record_action(ss, obs.cand, action), prefix), (logp, running)
+
+    def finished(carry, xs):
+      return carry, (jnp.zeros((B,), jnp.float32), jnp.zeros((B,), bool))
+
+    def step(carry, xs):
+      active = jnp.any(~carry[0].stopped) if early_exit else xs[1] < T
+      return skip_step(active, body, carry, xs, finished)
+
+    step = jax.checkpoint(step, policy=save_random_bits, prevent_cse=False)
+    (_, _, prefix), (logp, mask) = scan(step, (st0, sampler.start(B), prefix0),
+                                        (step_keys(key, T, 2), jnp.arange(T)), python_loop)
+    length = 1 + mask.sum(0).astype(jnp.int32)
+    last = jnp.take_along_axis(prefix, (length - 1)[:, None], 1)
+    nodes = jnp.where(jnp.arange(T + 1)[None] < length[:, None], prefix, last)
+    return SampledPaths(nodes=nodes, length=length, logp=logp, mask=mask)
+
+
+def path_episodes(batch: dict, paths: SampledPaths) -> dict:
+  """`batch`'s episodes with the sampled paths as their ground truth (goal: the path's end)."""
+  return dict(batch, path=paths.nodes, path_len=paths.length, goal=paths.nodes[
+      jnp.arange(paths.nodes.shape[0]), paths.length - 1])
 
 
 def rollout_route(world: sim.World, batch: dict, ro: Rollout, max_len: int,

@@ -21,10 +21,13 @@ from flax import struct
 from cccjax import losses, parallel, rollout, sim, xla
 from cccjax.config import BASE, Config, Method
 from cccjax.constants import PAD
-from cccjax.models import (Creator, Discriminator, Follower, Speaker, make_creator,
-                           make_discriminator, make_follower, make_speaker, model_config)
+from cccjax.models import (Creator, Discriminator, Follower, PathSampler, Speaker, make_creator,
+                           make_discriminator, make_follower, make_sampler, make_speaker,
+                           model_config)
 
-AGENTS = ("follower", "speaker", "creator", "discriminator")
+# Every preset carries every agent (one state layout for all phases and checkpoints); a method's
+# unused agents get zero gradients and keep their initial parameters.
+AGENTS = ("follower", "speaker", "creator", "discriminator", "sampler")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,6 +36,7 @@ class Agents:
   speaker: Speaker
   creator: Creator
   discriminator: Discriminator
+  sampler: PathSampler  # π_APS (method aps)
 
 
 def make_agents(cfg: Config, vocab_size: int, feat_dim: int) -> Agents:
@@ -41,27 +45,27 @@ def make_agents(cfg: Config, vocab_size: int, feat_dim: int) -> Agents:
   return Agents(follower=make_follower(kind, mc, feat_dim), speaker=make_speaker(mc, feat_dim),
                 creator=make_creator(mc, feat_dim, cfg.method.use_reference, cfg.creator_logit,
                                      cfg.creator_mix),
-                discriminator=make_discriminator(mc, feat_dim))
+                discriminator=make_discriminator(mc, feat_dim), sampler=make_sampler(mc, feat_dim))
 
 
 @struct.dataclass
 class TrainState:
   step: jax.Array  # () int32 updates done
-  params: dict  # {follower, speaker, creator, discriminator}
+  params: dict  # {follower, speaker, creator, discriminator, sampler}
   opt_state: Any
-  baselines: dict  # running means of the cycle rewards: f (2,), s (2,), u (); counts n*
+  baselines: dict  # running means of the rewards: cycles f (2,), s (2,), u (), APS p (); counts n*
   key: jax.Array  # typed base key; step keys are fold_in(key, step)
 
 
 def make_optimizer(cfg: Config) -> optax.GradientTransformation:
   """Per-agent optimizers through one transform (REFERENCE B1/B2: RMSprop for the follower, Adam
-  for the speaker; gradient norm clip 40). Choice (paper silent): Adam for creator and d."""
+  for the speaker; gradient norm clip 40). Choice (paper silent): Adam for creator, d and π_APS."""
   lr = cfg.learning_rate
   clip = lambda t: optax.chain(optax.clip_by_global_norm(cfg.clip_norm), t)
   transforms = dict(
       follower=clip(optax.rmsprop(lr, decay=0.99, eps=1e-8, eps_in_sqrt=False)),
       speaker=clip(optax.adam(lr)), creator=clip(optax.adam(lr)),
-      discriminator=clip(optax.adam(lr)))
+      discriminator=clip(optax.adam(lr)), sampler=clip(optax.adam(lr)))
   return optax.multi_transform(transforms, {a: a for a in AGENTS})
 
 
@@ -102,7 +106,8 @@ def _agent_init(agent, key: jax.Array) -> Any:
 
 def _init_rest(cfg: Config, params: dict, key: jax.Array) -> TrainState:
   zeros = lambda *s: jnp.zeros(s, jnp.float32)
-  baselines = dict(f=zeros(2), s=zeros(2), u=zeros(), nf=zeros(2), ns=zeros(2), nu=zeros())
+  baselines = dict(f=zeros(2), s=zeros(2), u=zeros(), p=zeros(), nf=zeros(2), ns=zeros(2),
+                   nu=zeros(), np=zeros())
   return TrainState(step=jnp.zeros((), jnp.int32), params=params,
                     opt_state=make_optimizer(cfg).init(params), baselines=baselines, key=key)
 
@@ -154,13 +159,14 @@ def _sample(spk, params, memory, mem_mask, key, max_len: int, first_row: int = 0
 
 
 def speaker_frozen(cfg: Config, method: Method) -> bool:
-  """BT's speaker keeps its parameters (no NLL) under `method` (cfg.bt_speaker)."""
-  return method.bt and cfg.bt_speaker == "frozen"
+  """BT's and APS's speaker keeps its parameters (no NLL) under `method` (cfg.bt_speaker)."""
+  return (method.bt or method.aps) and cfg.bt_speaker == "frozen"
 
 
 def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
   """loss(params, world, baselines, labeled, unlabeled, key) -> (scalar, aux)."""
   fol, spk, cre, dis = agents.follower, agents.speaker, agents.creator, agents.discriminator
+  smp = agents.sampler
   s = cfg.s
   teacher_horizon = s.low_teacher_horizon if fol.low_level else None
   w = cfg.w_cycle
@@ -261,6 +267,28 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
       out_u = dict(cyc_u_follower=t.scorer.mean(), cyc_u_speaker=t.sampler.mean(), score_u=t.score)
     return out, out_u
 
+  def augmentation(params, world, eps, k):
+    """The follower's teacher-forced rollout on paths `eps` labelled by the speaker (BT, APS;
+    REFERENCE B3): greedy instructions under env dropout, the speaker without gradient (frozen,
+    or trained on the labelled batch only, cfg.bt_speaker), the follower under the same mask;
+    -> the rollout and the terms: il_aug, and with RL (rcm) rl_aug, A2C on sampled rollouts."""
+    route = rollout.route_of_batch(world, eps)
+    Bu, F = eps["tokens"].shape[0], world.feature_dim
+    emask = _env_mask(k(20), Bu, F, cfg.env_dropout)
+    sp = jax.lax.stop_gradient(params["speaker"])
+    mem, mem_mask = spk.encode(sp, route.pano, route.act, route.mask, None, False, emask)
+    dec = spk.greedy(sp, mem, mem_mask, decode_limit(eps["tokens"]))
+    xa = jax.lax.stop_gradient(dec.tokens)
+    th = teacher_horizon or eps["path"].shape[1]
+    ro = rollout.follow(fol, params["follower"], world, eps, xa, dec.tok_mask, k(21), "teacher",
+                        th, env_mask=emask)
+    terms = dict(il_aug=losses.il_loss(ro))
+    if cfg.rl:
+      ro_s = rollout.follow(fol, params["follower"], world, eps, xa, dec.tok_mask, k(22),
+                            "sample", s.horizon, env_mask=emask)
+      terms["rl_aug"], _ = losses.a2c_loss(ro_s)
+    return ro, terms
+
   def loss(params, world, baselines, lab, unl, key):
     k = lambda i: jax.random.fold_in(key, i)
     X, Xm = lab["tokens"], lab["tokens"] != PAD
@@ -315,24 +343,23 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
           aux[f"cf_{name}"] = v[1]
 
     if method.bt:
-      Xu_route = rollout.route_of_batch(world, unl)
-      Bu = unl["tokens"].shape[0]
-      # The speaker labels sampled paths under env dropout (no gradient: frozen or trained on the
-      # labelled batch only, cfg.bt_speaker); the follower sees the same mask.
-      emask = _env_mask(k(20), Bu, F, cfg.env_dropout)
-      sp = jax.lax.stop_gradient(params["speaker"])
-      mu, mmu = spk.encode(sp, Xu_route.pano, Xu_route.act, Xu_route.mask, None, False, emask)
-      dec = spk.greedy(sp, mu, mmu, decode_limit(unl["tokens"]))
-      xa = jax.lax.stop_gradient(dec.tokens)
-      th = teacher_horizon or P
-      ro = rollout.follow(fol, params["follower"], world, unl, xa, dec.tok_mask, k(21),
-                          "teacher", th, env_mask=emask)
-      aux["il_aug"] = losses.il_loss(ro)
+      aux.update(augmentation(params, world, unl, k)[1])
+    if method.aps:
+      # π_APS draws a path from each unlabeled episode's start, as long as that episode's path
+      # (the unlabeled sampler's lengths, REFERENCE B6); the frozen speaker labels it and the
+      # follower trains on it. The sampler's reward is the follower's loss on its path.
+      paths = rollout.sample_paths(smp, params["sampler"], world, unl, k(30), True)
+      ro, terms = augmentation(params, world, rollout.path_episodes(unl, paths), k)
+      aux.update(terms)
+      reward = jax.lax.stop_gradient(losses.il_per_episode(ro))
+      # Choice: before any history the batch mean is the baseline (the cycle terms start at 0).
+      base = jnp.where(baselines["np"] == 0, reward.mean(), baselines["p"])
+      aux["aps"] = losses.aps_loss(paths.logp, paths.mask, reward, base)
+      aux.update(aps_reward=reward.mean(), aps_moves=paths.mask.sum(0).mean(), score_p=reward)
+      total += cfg.w_aps * aux["aps"]
+    if method.bt or method.aps:
       total += cfg.il_weight_aug * aux["il_aug"]
       if cfg.rl:
-        ro_s = rollout.follow(fol, params["follower"], world, unl, xa, dec.tok_mask, k(22),
-                              "sample", s.horizon, env_mask=emask)
-        aux["rl_aug"], _ = losses.a2c_loss(ro_s)
         total += aux["rl_aug"]
     if method.cycle_u:  # computed with the labeled terms (env_terms)
       aux.update(aux_u)
@@ -353,8 +380,9 @@ def _update_baselines(cfg: Config, bl: dict, aux: dict) -> dict:
         b, n = losses.update_baseline(bl[key][e], bl["n" + key][e], scores[e], m)
         bl[key] = bl[key].at[e].set(b)
         bl["n" + key] = bl["n" + key].at[e].set(n)
-  if "score_u" in aux:
-    bl["u"], bl["nu"] = losses.update_baseline(bl["u"], bl["nu"], aux.pop("score_u"), m)
+  for name, key in (("score_u", "u"), ("score_p", "p")):
+    if name in aux:
+      bl[key], bl["n" + key] = losses.update_baseline(bl[key], bl["n" + key], aux.pop(name), m)
   return bl
 
 

@@ -88,19 +88,17 @@ def make_pushes(cfg, agents, world, route_len: int, batch_size: int):
 def probe(run: str, batches: int = 4, which: str = "latest", cache_dir: str = DEFAULT_CACHE
           ) -> dict:
   from cccjax import evaluate, rollout, sim
-  from cccjax.data import r2r
-  from experiments.run import batch_indices
+  from experiments.run import batch_indices, unlabeled_paths
   if batches < 1:
     raise UsageError(f"--batches {batches}: expected at least 1")
   cfg, ds, agents, state, root = restore_run(run, [], which, cache_dir=cache_dir)
   world = sim.make_world(ds.graphs(), ds.features)
   eps = ds.splits["train"]
-  unlabeled = r2r.sample_paths(ds.arrays, ds.index, ds.split_scans("train"),
-                               num=max(len(eps), 1000), seed=cfg.seed)
+  unlabeled = unlabeled_paths(cfg, ds)  # the run's
   draw = lambda n, size, i: batch_indices(cfg.seed, i, n, size, BATCH_STREAM)
   idx = [draw(len(eps), cfg.batch_size, i) for i in range(batches)]
   labs = [eps.take(ix) for ix in idx]
-  unls = [unlabeled.take(batch_indices(cfg.seed, i, len(unlabeled), cfg.s.unlabeled_batch,
+  unls = [unlabeled.take(batch_indices(cfg.seed, i, len(unlabeled), cfg.unlabeled_batch_size,
                                        BATCH_STREAM + 1)) for i in range(batches)]
   route_len = rollout.route_of_batch(world, labs[0]).mask.shape[1]
   names_for, fn = make_pushes(cfg, agents, world, route_len, cfg.batch_size)

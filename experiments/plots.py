@@ -10,7 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 CURVES = ("loss", "il", "nll", "cf_il", "cf_nll", "cyc_a_follower", "cyc_x_speaker", "creator_l2",
-          "lambda", "rl")
+          "lambda", "rl", "il_aug", "aps")
 
 
 def learning_curves(rows, path: str, title: str) -> None:
@@ -33,6 +33,23 @@ def learning_curves(rows, path: str, title: str) -> None:
   ax2.set_title("greedy follower success rate")
   ax2.legend()
   fig.suptitle(title)
+  fig.tight_layout()
+  os.makedirs(os.path.dirname(path), exist_ok=True)
+  fig.savefig(path, dpi=100)
+  plt.close(fig)
+
+
+def aps_losses(rows, path: str, title: str) -> None:
+  """The follower's loss on π_APS's paths and on shortest paths of the same starts and lengths,
+  at every evaluation (evaluate.make_aps_check): an adversarial sampler keeps the first above."""
+  evals = [r for r in rows if r["kind"] == "eval" and "aps" in r]
+  fig, ax = plt.subplots(figsize=(6, 4))
+  for name, label in (("sampled", "π_APS paths"), ("shortest", "unlabeled sampler's paths")):
+    ax.plot([r["step"] for r in evals], [r["aps"][name] for r in evals], marker="o", label=label)
+  ax.set_xlabel("step")
+  ax.set_ylabel("follower loss per path (CE summed over steps)")
+  ax.set_title(title)
+  ax.legend()
   fig.tight_layout()
   os.makedirs(os.path.dirname(path), exist_ok=True)
   fig.savefig(path, dpi=100)

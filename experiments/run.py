@@ -308,6 +308,19 @@ def batch_indices(seed: int, step: int, n: int, size: int, stream: int) -> np.nd
   return rng.choice(n, size=size, replace=size > n)
 
 
+def unlabeled_paths(cfg, ds):
+  """The run's unlabeled paths (cycle_u, BT, APS), as the config's path settings ask; settings
+  that no pair of training viewpoints meets are a UsageError naming them."""
+  from cccjax.data import r2r
+  try:
+    return r2r.sample_paths(ds.arrays, ds.index, ds.split_scans("train"),
+                            num=max(len(ds.splits["train"]), 1000), seed=cfg.seed,
+                            min_edges=cfg.path_min_edges, max_edges=cfg.path_max_edges)
+  except r2r.EpisodeError as err:
+    raise UsageError(f"--set path_min_edges={cfg.path_min_edges} path_max_edges="
+                     f"{cfg.path_max_edges}: {err}") from None
+
+
 def train(args, cfg, data: dict) -> dict:
   from cccjax import parallel
 
@@ -315,7 +328,7 @@ def train(args, cfg, data: dict) -> dict:
   mesh = parallel.make_mesh()
   try:
     parallel.check_divisible(mesh, cfg.batch_size, "batch size")
-    parallel.check_divisible(mesh, cfg.s.unlabeled_batch, "unlabeled batch size")
+    parallel.check_divisible(mesh, cfg.unlabeled_batch_size, "unlabeled batch size")
   except ValueError as err:
     raise UsageError(str(err)) from None
   workdir = args.workdir or os.path.join("runs", f"{cfg.preset}-{cfg.scale}-seed{cfg.seed}")
@@ -349,6 +362,7 @@ def _train_holding(args, cfg, data, mesh, workdir, t_start) -> dict:
       ("test",) if os.path.exists(os.path.join(data["root"], "annotations", "R2R_test.json")) else ())
   ds = dataset_lib.load_dataset(data["root"], splits=splits, features=data["features"],
                                 cache_dir=args.cache_dir)
+  unlabeled = unlabeled_paths(cfg, ds)  # before anything is written: its settings may not fit
   record = dict(config=cfg.to_json(), data=data, feature_dim=ds.feature_dim,
                 versions=versions(), device=device_info())
   resuming = check_run_dir(workdir, record)
@@ -381,8 +395,6 @@ def _train_holding(args, cfg, data, mesh, workdir, t_start) -> dict:
     say(f"resuming {workdir} at step {start}")
 
   train_eps = ds.splits["train"]
-  unlabeled = r2r.sample_paths(ds.arrays, ds.index, ds.split_scans("train"),
-                               num=max(len(train_eps), 1000), seed=cfg.seed)
   step_fn = train_lib.make_phased_step(cfg, agents, mesh)
   fol_eval = evaluate.make_follower_eval(agents.follower, cfg.s.horizon)
   s = cfg.s
@@ -391,6 +403,11 @@ def _train_holding(args, cfg, data, mesh, workdir, t_start) -> dict:
   params_finite = jax.jit(lambda p: jnp.all(jnp.stack(
       [jnp.isfinite(x).all() for x in jax.tree.leaves(p)])))
 
+  if cfg.method.aps:  # is the sampler adversarial? (evaluate.make_aps_check)
+    aps_check = evaluate.make_aps_check(agents, s.low_teacher_horizon if cfg.follower ==
+                                        "seq2seq" else None)
+    aps_batch = unlabeled.take(np.arange(min(len(unlabeled), s.eval_batch)))
+
   def run_eval(st, step):
     row = dict(step=step, kind="eval")
     params = parallel.local_copy(st.params["follower"])
@@ -398,6 +415,10 @@ def _train_holding(args, cfg, data, mesh, workdir, t_start) -> dict:
       summary, _, _ = evaluate.evaluate_follower(fol_eval, params, world, ds.splits[split],
                                                  s.eval_batch)
       row[split] = summary
+    if cfg.method.aps:  # the same paths and draw at every evaluation
+      out = aps_check(parallel.local_copy(st.params), world, aps_batch,
+                      jax.random.key(cfg.seed, impl=cfg.prng_impl))
+      row["aps"] = evaluate.aps_summary(jax.device_get(out))
     return row
 
   from tqdm import tqdm
@@ -410,7 +431,7 @@ def _train_holding(args, cfg, data, mesh, workdir, t_start) -> dict:
     t0 = time.time()
     # The same global batch in every process; each transfers only its own rows.
     lab = train_eps.take(batch_indices(cfg.seed, i, len(train_eps), cfg.batch_size, 0))
-    unl = unlabeled.take(batch_indices(cfg.seed, i, len(unlabeled), s.unlabeled_batch, 1))
+    unl = unlabeled.take(batch_indices(cfg.seed, i, len(unlabeled), cfg.unlabeled_batch_size, 1))
     state, m = step_fn(world_mesh, state, parallel.shard_batch(mesh, lab),
                        parallel.shard_batch(mesh, unl), i)
     if compiled_at is None:
@@ -461,6 +482,8 @@ def _train_holding(args, cfg, data, mesh, workdir, t_start) -> dict:
       from experiments import plots
       plots.learning_curves(log.rows, os.path.join(workdir, "plots", "learning_curves.png"),
                             cfg.preset)
+      if cfg.method.aps:
+        plots.aps_losses(log.rows, os.path.join(workdir, "plots", "aps_losses.png"), cfg.preset)
     except ImportError:
       pass
     print(table)

@@ -265,7 +265,8 @@ def test_bad_command_lines_exit_2(tmp_path, capsys):
   assert "--set creator_logit=sigmoid: expected one of ('centred', 'paper')" in capsys.readouterr().err
   assert run_cli.main(["--list"]) == 0
   listing = capsys.readouterr().out
-  assert "Table 4" in listing and "Supp. Table 5" in listing and len(listing.splitlines()) == 17
+  assert "Table 4" in listing and "Supp. Table 5" in listing and len(listing.splitlines()) == 20
+  assert "sf_aps          Table 1: Speaker-Follower + APS" in listing
 
 
 # Every Config field a command line can set: (a value of the wrong type, an out-of-range value or
@@ -276,13 +277,14 @@ BAD_VALUES = dict(
     w_cf_task=("one", "-1e-3"), w_l2=("false", "NaN"), w_adv=("{}", "-1"), w_disc=("x", "Infinity"),
     clip_norm=("big", "0"), env_dropout=("half", "1"), baseline_momentum=("0.9.1", "1.5"),
     creator_logit=("3", "sigmoid"), creator_mix=("1", "max"), disc_loss=("1", "hinge"),
-    bt_speaker=("0", "thawed"), adv_form=("1", "hinge"),
+    bt_speaker=("0", "thawed"), adv_form=("1", "hinge"), w_aps=("big", "-1"),
+    unlabeled_batch=("4.5", "0"), path_min_edges=("four", "0"), path_max_edges=("[6]", "-6"),
     prng_impl=("0", "philox"),
     instructions=("true", "shuffled"))
 OWN_OPTION = ("seed", "steps")
 BAD_OPTIONS = (["--ckpt_every", "0"], ["--ckpt_every", "often"], ["--world_seed", "-1"],
                ["--num_processes", "0"], ["--process_id", "-1"], ["--scale", "huge"],
-               ["--data", "coco"])
+               ["--data", "coco"], ["--set", "path_min_edges=7"])  # above path_max_edges (6)
 
 
 def _exit_code(main, argv):
@@ -311,6 +313,13 @@ def test_every_bad_value_exits_2_before_anything_is_written(tiny_world_dir, tmp_
     assert case[0] in err[-1] and case[1].split("=")[-1] in err[-1], (case, err)
     assert "expected" in err[-1] or "invalid" in err[-1], (case, err)
     assert not (tmp_path / "w").exists() and not (tmp_path / "cache").exists(), case
+  # Path lengths that no pair of the training houses' viewpoints has: found once the graphs are
+  # read, still before the run directory is written.
+  long = ["--set", "path_min_edges=40", "path_max_edges=45"]
+  assert run_cli.main(base + long) == 2
+  err = capsys.readouterr().err
+  assert "path_min_edges=40" in err and "longest such shortest path has" in err, err
+  assert not (tmp_path / "w").exists()
   (tmp_path / "file").write_text("")
   assert run_cli.main(base[:-1] + [str(tmp_path / "file")]) == 2
   assert "a file, not a directory" in capsys.readouterr().err

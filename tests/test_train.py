@@ -271,7 +271,7 @@ def test_train_step_traces_once_and_updates_everything(setup, smoke_step):
   assert step._cache_size() == entries  # new batches, no new trace
   m = jax.device_get(m)
   assert _finite(m) and int(state.step) == 3
-  for a in train.AGENTS:
+  for a in set(train.AGENTS) - {"sampler"}:  # π_APS is APS's alone
     assert m[f"gnorm_{a}"] > 0, a
     moved = jax.tree.leaves(jax.tree.map(lambda x, y: np.abs(x - np.asarray(y)).max(), before[a],
                                          state.params[a]))
@@ -397,14 +397,14 @@ def test_follower_and_speaker_learn_a_handful_of_episodes(setup, smoke_step):
 
 # --- every preset ---------------------------------------------------------------------------------
 
-# By default, steps whose programs together hold every computation of Table 1's nine: each
-# follower's ccc step (counterfactual scene, cycles), the seq2seq and rcm bt steps, whose labeled
-# terms are their base steps' follower terms (factual, no scene: IL, and A2C where the follower
-# has it) and whose unlabeled terms are BT's (a frozen speaker's labels, IL on them), plus sf_base
-# for the speaker's NLL on factual routes, which no bt step trains, and the sf follower's
-# factual IL. seq2seq_base, rcm_base and sf_bt add no computation of their own (sf_bt: the BT
-# terms above, read by the sf follower of sf_base): they run with --all-presets.
-COVERING = {f"{f}_ccc" for f in ("seq2seq", "sf", "rcm")} | {"seq2seq_bt", "rcm_bt", "sf_base"}
+# By default, steps whose programs together hold every computation of Table 1's twelve: each
+# follower's ccc step (counterfactual scene, cycles) and aps step, whose labeled terms are its base
+# step's follower terms (factual, no scene: IL, and A2C where the follower has it) and whose
+# unlabeled terms are BT's (a frozen speaker's labels, IL on them: `augmentation`) on π_APS's
+# paths, plus sf_base for the speaker's NLL on factual routes, which no aps step trains, and the
+# sf follower's factual IL. The base and bt steps add no computation of their own (bt: the aps
+# step's terms on the unlabeled sampler's paths): they run with --all-presets.
+COVERING = {f"{f}_{m}" for f in ("seq2seq", "sf", "rcm") for m in ("ccc", "aps")} | {"sf_base"}
 # Steps other tests run too, as runs compile them (sf_base's trains 600 steps above).
 SHARED_STEPS = ("sf_ccc", "sf_base")
 
@@ -429,7 +429,8 @@ def test_one_train_step_of_every_preset(setup, preset, request, smoke_step):
   assert m["gnorm_follower"] > 0
   assert (m["gnorm_creator"] > 0) == uses_creator
   assert (m["gnorm_discriminator"] > 0) == (uses_creator and cfg.method.creator_adv)
-  assert (m["gnorm_speaker"] > 0) == (not cfg.method.bt)
+  assert (m["gnorm_speaker"] > 0) == (not (cfg.method.bt or cfg.method.aps))
+  assert (m["gnorm_sampler"] > 0) == cfg.method.aps
 
 
 def test_bt_speaker_nll_keeps_training_the_speaker_on_labels_only(setup):

@@ -158,17 +158,19 @@ def sample_paths(arrays: Mapping[str, np.ndarray], index: GraphIndex, scans: Seq
   """Unlabeled paths for the cycle loss (R2R protocol): shortest paths of `min_edges`-`max_edges`
   edges and at least `min_dist` metres between viewpoints of the given scans, drawn uniformly
   over all such pairs without replacement (with replacement only if `num` exceeds them)."""
-  pairs = []
+  pairs, longest = [], 0
   for scan in sorted(set(scans)):
     s = index.scan_id(scan)
     h = hop_counts(arrays, s)
     ok = (h >= min_edges) & (h <= max_edges) & (arrays["dist"][s] >= min_dist)
     i, j = np.nonzero(ok)
     pairs.append(np.stack([np.full_like(i, s), i, j], -1))
+    longest = max(longest, int(h[arrays["dist"][s] >= min_dist].max(initial=0)))
   pairs = np.concatenate(pairs)
   if len(pairs) == 0:
     raise EpisodeError(f"no viewpoint pairs with {min_edges}-{max_edges} edges and >= {min_dist} m"
-                       f" in scans {sorted(set(scans))}")
+                       f" in the {len(set(scans))} scans (their longest such shortest path has"
+                       f" {longest} edges)")
   rng = np.random.default_rng(np.random.SeedSequence([seed, 0x5A3F]))
   pick = rng.choice(len(pairs), size=num, replace=num > len(pairs))
   chosen = pairs[pick]

@@ -1,7 +1,8 @@
 """The agents' neural modules, as pure functions of parameter pytrees.
 
-`make_follower`, `make_speaker`, `make_creator` and `make_discriminator` return small frozen facades
-whose methods take `params` first; the Flax modules behind them are their `.module`.
+`make_follower`, `make_speaker`, `make_creator`, `make_discriminator` and `make_sampler` return
+small frozen facades whose methods take `params` first; the Flax modules behind them are their
+`.module`.
 """
 
 from cccjax.models.creator import (Creator, Discriminator, make_creator, make_discriminator, mix,
@@ -9,11 +10,12 @@ from cccjax.models.creator import (Creator, Discriminator, make_creator, make_di
 from cccjax.models.follower import (KINDS as FOLLOWER_KINDS, Follower, FollowerState, LowObs,
                                     PanoObs, make_follower, record_action)
 from cccjax.models.layers import LSTMState, ModelConfig, model_config, param_count
+from cccjax.models.sampler import PathSampler, make_sampler
 from cccjax.models.speaker import Decoded, Speaker, make_speaker
 
 __all__ = [
     "Creator", "Decoded", "Discriminator", "FOLLOWER_KINDS", "Follower", "FollowerState", "LSTMState",
-    "LowObs", "ModelConfig", "PanoObs", "Speaker", "make_creator", "make_discriminator",
-    "make_follower", "make_speaker", "mix", "model_config", "param_count", "rebuild_action",
-    "record_action",
+    "LowObs", "ModelConfig", "PanoObs", "PathSampler", "Speaker", "make_creator",
+    "make_discriminator", "make_follower", "make_sampler", "make_speaker", "mix", "model_config",
+    "param_count", "rebuild_action", "record_action",
 ]
