@@ -13,8 +13,9 @@ from cccjax.constants import ANGLE_DIM, EOS, NUM_LOW_ACTIONS, NUM_VIEWS, PAD, UN
 from cccjax.models import (LowObs, PanoObs, make_creator, make_discriminator, make_follower,
                            make_speaker, mix, model_config, rebuild_action, record_action)
 from cccjax.models.layers import (LSTM, Dense, Dropout, argmax, LSTMState, SeqEncoder, SoftDotAttention,
-                                  categorical, keep_mask, masked_max, masked_softmax, reverse_valid,
-                                  rngs_for, sequence_keep_mask, tile_angles, zero_state)
+                                  categorical, keep_mask, masked_max, masked_softmax, open_uniform,
+                                  reverse_valid, rngs_for, sequence_keep_mask, tile_angles,
+                                  zero_state)
 
 VOCAB = 12
 BOS = VOCAB - 1
@@ -240,6 +241,18 @@ def test_categorical_samples_the_softmax():
   assert not np.any(draws[:, 0] == 3) and not np.any(draws[:, 1] == 1)
   again = np.asarray(jax.jit(lambda k: categorical(k, logits))(key(0)))
   np.testing.assert_array_equal(again, np.asarray(jax.jit(lambda k: categorical(k, logits))(key(0))))
+
+
+def test_gumbel_noise_is_finite_at_the_extreme_bits():
+  """The largest 24-bit value once rounded to u = 1 (infinite noise, NaN on a masked entry, an
+  index past the axis: a NaN APS loss in a low-resource run); every uint32 maps into (0, 1)."""
+  bits = jnp.array([0, 255, 2**31, 2**32 - 257, 2**32 - 256, 2**32 - 1], jnp.uint32)
+  u = np.asarray(open_uniform(bits))
+  assert (u > 0).all() and (u < 1).all()
+  noise = -np.log(-np.log(u))
+  assert np.isfinite(noise).all()
+  logits = np.array([-np.inf, 0.0])  # the masked entry plus the largest noise stays -inf
+  assert np.isneginf(logits[0] + noise.max()) and np.argmax(logits + noise.max()) == 1
 
 
 def test_soft_dot_attention_hand_checked():

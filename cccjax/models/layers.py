@@ -230,9 +230,17 @@ def categorical(key: jax.Array, logits: jax.Array) -> jax.Array:
   """A sample of the last axis's softmax(logits) (entries at -inf never), as
   jax.random.categorical by the Gumbel-max trick, with keep_mask's hash bits for the noise:
   the speaker samples a (B, V) draw at every decoding step, and XLA:CPU's generator spent
-  3-12 ns per element on it (README, Performance). 24 bits of uniform, open interval."""
-  u = ((_hash_bits(key, logits.shape) >> 8).astype(jnp.float32) + 0.5) * (2.0 ** -24)
-  return argmax(logits - jnp.log(-jnp.log(u)))
+  3-12 ns per element on it (README, Performance)."""
+  return argmax(logits - jnp.log(-jnp.log(open_uniform(_hash_bits(key, logits.shape)))))
+
+
+def open_uniform(bits: jax.Array) -> jax.Array:
+  """float32 uniforms in the open interval (0, 1) from uint32 bits (their top 24). k + 0.5 rounds
+  to 2^24 for k = 2^24 - 1, and u = 1 made the Gumbel noise infinite: a masked (-inf) entry then
+  read NaN and `argmax` answered the axis length (an action or token that does not exist, once
+  in about 2^24 draws); the largest value is held below 1."""
+  u = ((bits >> 8).astype(jnp.float32) + 0.5) * (2.0 ** -24)
+  return jnp.minimum(u, 1.0 - 2.0 ** -24)
 
 
 def sequence_dropout(x: jax.Array, key: jax.Array, rate: float, position: jax.Array | int = 0,
