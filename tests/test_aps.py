@@ -90,16 +90,23 @@ def test_aps_loss_pushes_up_the_paths_the_follower_finds_hard():
   np.testing.assert_allclose(g, [[-0.5, 0.5], [-0.5, 0.0]])
 
 
-@pytest.mark.slow
-def test_aps_gradient_routing(tiny_world):
-  """The sampler learns from L_APS alone, the follower from its IL on the sampled paths and
-  not from L_APS, and the frozen speaker from neither."""
+@pytest.fixture(scope="module")
+def aps_setup(tiny_world):
+  """sf_aps's agents at the smoke scale, their initial state, the tiny world and 16 of its
+  unlabeled paths."""
   ds = tiny_world
-  world = sim.make_world(ds.graphs(), ds.features)
   cfg = config.make_config("sf_aps", "smoke")
   agents = train.make_agents(cfg, len(ds.vocab), ds.feature_dim)
-  state = train.init_state(cfg, agents)
-  unl = r2r.sample_paths(ds.arrays, ds.index, ds.split_scans("train"), 8, seed=0)
+  unl = r2r.sample_paths(ds.arrays, ds.index, ds.split_scans("train"), 16, seed=0)
+  return (ds, sim.make_world(ds.graphs(), ds.features), cfg, agents,
+          train.init_state(cfg, agents), unl)
+
+
+@pytest.mark.slow
+def test_aps_gradient_routing(aps_setup):
+  """The sampler learns from L_APS alone, the follower from its IL on the sampled paths and
+  not from L_APS, and the frozen speaker from nothing: exactly zero."""
+  ds, world, cfg, agents, state, unl = aps_setup
   lab = ds.splits["train"].take(np.arange(cfg.batch_size))
   u = unl.take(np.arange(cfg.unlabeled_batch_size))
   loss = train.make_loss(cfg, agents, cfg.method)
@@ -115,20 +122,13 @@ def test_aps_gradient_routing(tiny_world):
   trained = {n: {a for a, v in p.items() if v > 0} for n, p in g.items()}
   assert trained["aps"] == {"sampler"}
   assert trained["il_aug"] == {"follower"}
-  # The whole loss: the speaker's gradient is its NLL's (none trains it when frozen: the
-  # train step zeroes its update, test_train), the sampler's is L_APS's.
-  assert "sampler" in trained["loss"] and "follower" in trained["loss"]
+  assert trained["loss"] == {"follower", "sampler"}  # the frozen speaker has no NLL either
   assert g["loss"]["sampler"] == pytest.approx(g["aps"]["sampler"], rel=1e-6)
 
 
 @pytest.mark.slow
-def test_aps_check_scores_sampled_and_shortest_paths(tiny_world):
-  ds = tiny_world
-  world = sim.make_world(ds.graphs(), ds.features)
-  cfg = config.make_config("sf_aps", "smoke")
-  agents = train.make_agents(cfg, len(ds.vocab), ds.feature_dim)
-  state = train.init_state(cfg, agents)
-  unl = r2r.sample_paths(ds.arrays, ds.index, ds.split_scans("train"), 16, seed=0)
+def test_aps_check_scores_sampled_and_shortest_paths(aps_setup):
+  _, world, _, agents, state, unl = aps_setup
   b = unl.take(np.arange(16))
   out = jax.device_get(evaluate.make_aps_check(agents)(state.params, world, b, jax.random.key(0)))
   assert all(np.isfinite(v).all() for v in out.values())
