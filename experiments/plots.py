@@ -39,13 +39,16 @@ def learning_curves(rows, path: str, title: str) -> None:
   plt.close(fig)
 
 
-def aps_losses(rows, path: str, title: str) -> None:
+def aps_losses(rows, path: str, title: str, start: int | None = None) -> None:
   """The follower's loss on π_APS's paths and on shortest paths of the same starts and lengths,
-  at every evaluation (evaluate.make_aps_check): an adversarial sampler keeps the first above."""
+  at every evaluation (evaluate.make_aps_check): an adversarial sampler keeps the first above.
+  `start`: the step from which π_APS trains (the end of pretraining)."""
   evals = [r for r in rows if r["kind"] == "eval" and "aps" in r]
   fig, ax = plt.subplots(figsize=(6, 4))
   for name, label in (("sampled", "π_APS paths"), ("shortest", "unlabeled sampler's paths")):
     ax.plot([r["step"] for r in evals], [r["aps"][name] for r in evals], marker="o", label=label)
+  if start:
+    ax.axvline(start, linestyle=":", color="grey", label="π_APS trains from here")
   ax.set_xlabel("step")
   ax.set_ylabel("follower loss per path (CE summed over steps)")
   ax.set_title(title)

@@ -483,7 +483,8 @@ def _train_holding(args, cfg, data, mesh, workdir, t_start) -> dict:
       plots.learning_curves(log.rows, os.path.join(workdir, "plots", "learning_curves.png"),
                             cfg.preset)
       if cfg.method.aps:
-        plots.aps_losses(log.rows, os.path.join(workdir, "plots", "aps_losses.png"), cfg.preset)
+        plots.aps_losses(log.rows, os.path.join(workdir, "plots", "aps_losses.png"), cfg.preset,
+                         cfg.pretrain_steps)
     except ImportError:
       pass
     print(table)

@@ -1,6 +1,7 @@
 """experiments.run and experiments.eval end to end at the smoke scale: resume after SIGKILL is
 bitwise identical, bad input exits 2 without overwriting, a run directory rebuilds its agents."""
 
+import argparse
 import dataclasses
 import json
 import os
@@ -267,6 +268,14 @@ def test_bad_command_lines_exit_2(tmp_path, capsys):
   listing = capsys.readouterr().out
   assert "Table 4" in listing and "Supp. Table 5" in listing and len(listing.splitlines()) == 20
   assert "sf_aps          Table 1: Speaker-Follower + APS" in listing
+
+
+def test_table_names_expand_to_the_papers_rows():
+  table1 = sweep_cli.presets_of(argparse.Namespace(preset=None, presets=["table1"]))
+  assert len(table1) == 12 and len(set(table1)) == 12  # 3 followers x base, BT, APS, CCC
+  assert {"seq2seq_aps", "sf_aps", "rcm_aps"} <= set(table1)
+  assert sweep_cli.presets_of(argparse.Namespace(preset=None, presets=["table4", "sf_aps"]))[
+      -1] == "sf_aps"
 
 
 # Every Config field a command line can set: (a value of the wrong type, an out-of-range value or
