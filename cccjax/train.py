@@ -25,9 +25,16 @@ from cccjax.models import (Creator, Discriminator, Follower, PathSampler, Speake
                            make_discriminator, make_follower, make_sampler, make_speaker,
                            model_config)
 
-# Every preset carries every agent (one state layout for all phases and checkpoints); a method's
-# unused agents get zero gradients and keep their initial parameters.
+# The agents a state can hold, in the order their initial keys are folded in.
 AGENTS = ("follower", "speaker", "creator", "discriminator", "sampler")
+
+
+def agents_of(cfg: Config) -> tuple[str, ...]:
+  """The agents a preset's state holds, the same in every phase, so that one layout serves its
+  phases and checkpoints (a phase's unused agents get zero gradients). π_APS only where the
+  preset is APS: at the paper scale and 2048-d features its 11.3 M parameters and their Adam
+  moments take 136 MB, and the other presets' checkpoints keep their layout."""
+  return AGENTS if cfg.method.aps else tuple(a for a in AGENTS if a != "sampler")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,7 +58,7 @@ def make_agents(cfg: Config, vocab_size: int, feat_dim: int) -> Agents:
 @struct.dataclass
 class TrainState:
   step: jax.Array  # () int32 updates done
-  params: dict  # {follower, speaker, creator, discriminator, sampler}
+  params: dict  # {follower, speaker, creator, discriminator}, + sampler for APS (agents_of)
   opt_state: Any
   baselines: dict  # running means of the rewards: cycles f (2,), s (2,), u (), APS p (); counts n*
   key: jax.Array  # typed base key; step keys are fold_in(key, step)
@@ -66,7 +73,8 @@ def make_optimizer(cfg: Config) -> optax.GradientTransformation:
       follower=clip(optax.rmsprop(lr, decay=0.99, eps=1e-8, eps_in_sqrt=False)),
       speaker=clip(optax.adam(lr)), creator=clip(optax.adam(lr)),
       discriminator=clip(optax.adam(lr)), sampler=clip(optax.adam(lr)))
-  return optax.multi_transform(transforms, {a: a for a in AGENTS})
+  agents = agents_of(cfg)
+  return optax.multi_transform({a: transforms[a] for a in agents}, {a: a for a in agents})
 
 
 def init_state(cfg: Config, agents: Agents, key: jax.Array | None = None,
@@ -80,7 +88,7 @@ def init_state(cfg: Config, agents: Agents, key: jax.Array | None = None,
   replicated = parallel.replicated(mesh)
   init_key, base_key = jax.random.split(parallel.replicate(mesh, key))
   params = {a: _init_agent(getattr(agents, a), jax.random.fold_in(init_key, i), replicated)
-            for i, a in enumerate(AGENTS)}
+            for i, a in enumerate(AGENTS) if a in agents_of(cfg)}
   return jax.jit(_init_rest, static_argnums=0, out_shardings=replicated)(cfg, params, base_key)
 
 
@@ -89,7 +97,7 @@ def state_template(cfg: Config, agents: Agents) -> TrainState:
   the initialisers: the target of a checkpoint restore (experiments.eval)."""
   mesh = parallel.make_mesh()
   key = jax.random.key(0, impl=cfg.prng_impl)
-  params = {a: jax.eval_shape(getattr(agents, a).init, key) for a in AGENTS}
+  params = {a: jax.eval_shape(getattr(agents, a).init, key) for a in agents_of(cfg)}
   abstract = jax.eval_shape(functools.partial(_init_rest, cfg), params, key).replace(key=None)
   zeros = jax.jit(lambda: jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), abstract),
                   out_shardings=parallel.replicated(mesh))()
@@ -106,8 +114,9 @@ def _agent_init(agent, key: jax.Array) -> Any:
 
 def _init_rest(cfg: Config, params: dict, key: jax.Array) -> TrainState:
   zeros = lambda *s: jnp.zeros(s, jnp.float32)
-  baselines = dict(f=zeros(2), s=zeros(2), u=zeros(), p=zeros(), nf=zeros(2), ns=zeros(2),
-                   nu=zeros(), np=zeros())
+  baselines = dict(f=zeros(2), s=zeros(2), u=zeros(), nf=zeros(2), ns=zeros(2), nu=zeros())
+  if cfg.method.aps:  # π_APS's reward baseline
+    baselines.update(p=zeros(), np=zeros())
   return TrainState(step=jnp.zeros((), jnp.int32), params=params,
                     opt_state=make_optimizer(cfg).init(params), baselines=baselines, key=key)
 
@@ -410,7 +419,7 @@ def make_train_step(cfg: Config, agents: Agents, method: Method | None = None,
       updates[a] = jax.tree.map(jnp.zeros_like, updates[a])
     params = optax.apply_updates(state.params, updates)
     baselines = _update_baselines(cfg, state.baselines, aux)
-    aux.update({f"gnorm_{a}": optax.tree.norm(grads[a]) for a in AGENTS})
+    aux.update({f"gnorm_{a}": optax.tree.norm(g) for a, g in grads.items()})
     new = state.replace(step=state.step + 1, params=params, opt_state=opt_state,
                         baselines=baselines)
     return new, aux

@@ -390,7 +390,7 @@ def _train_holding(args, cfg, data, mesh, workdir, t_start) -> dict:
   if start == 0:
     say(f"{cfg.preset} ({cfg.follower} follower, method {cfg.method.name}), scale {cfg.scale},"
           f" {cfg.num_steps} steps, data {data['root']} (F = {ds.feature_dim}); parameters: " +
-          ", ".join(f"{a} {param_count(state.params[a]):,}" for a in train_lib.AGENTS))
+          ", ".join(f"{a} {param_count(p):,}" for a, p in state.params.items()))
   else:
     say(f"resuming {workdir} at step {start}")
 

@@ -115,7 +115,7 @@ def test_aps_gradient_routing(aps_setup):
     g = jax.grad(lambda p: loss(p, world, state.baselines, lab, u, jax.random.key(1))[1][name])(
         state.params)
     return {a: jnp.max(jnp.stack([jnp.abs(x).max() for x in jax.tree.leaves(g[a])]))
-            for a in train.AGENTS}
+            for a in train.agents_of(cfg)}
 
   g = jax.device_get(jax.jit(lambda: {n: peaks(n) for n in ("aps", "il_aug", "loss")},
                              compiler_options=FAST_COMPILE)())

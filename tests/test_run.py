@@ -229,7 +229,7 @@ def test_angle_only_agents_trace_and_checkpoint_bit_for_bit(tiny_world, tmp_path
   cfg = config.make_config("sf_ccc", "smoke")
   agents = train.make_agents(cfg, len(ds.vocab), 0)
   key = jax.random.key(0, impl=cfg.prng_impl)
-  params = {a: jax.eval_shape(getattr(agents, a).init, key) for a in train.AGENTS}
+  params = {a: jax.eval_shape(getattr(agents, a).init, key) for a in train.agents_of(cfg)}
   shapes = jax.eval_shape(lambda p, k: train._init_rest(cfg, p, k), params, key)  # init_state's
   rng = np.random.default_rng(0)
   fill = lambda x: (jax.random.key(7, impl=cfg.prng_impl)

@@ -271,7 +271,8 @@ def test_train_step_traces_once_and_updates_everything(setup, smoke_step):
   assert step._cache_size() == entries  # new batches, no new trace
   m = jax.device_get(m)
   assert _finite(m) and int(state.step) == 3
-  for a in set(train.AGENTS) - {"sampler"}:  # π_APS is APS's alone
+  assert set(state.params) == set(train.agents_of(cfg)) == set(train.AGENTS[:4])  # no π_APS
+  for a in train.agents_of(cfg):
     assert m[f"gnorm_{a}"] > 0, a
     moved = jax.tree.leaves(jax.tree.map(lambda x, y: np.abs(x - np.asarray(y)).max(), before[a],
                                          state.params[a]))
@@ -308,7 +309,7 @@ def term_grads(setup):
   def grads(weights):
     (total, full), g = jax.value_and_grad(weighted, has_aux=True)(state.params, weights)
     peak = {a: jnp.max(jnp.stack([jnp.abs(x).max() for x in jax.tree.leaves(g[a]) if x.size]))
-            for a in train.AGENTS}
+            for a in train.agents_of(cfg)}
     return peak, total, full
 
   names, seen = sorted(_terms(cfg)), {}
@@ -430,7 +431,7 @@ def test_one_train_step_of_every_preset(setup, preset, request, smoke_step):
   assert (m["gnorm_creator"] > 0) == uses_creator
   assert (m["gnorm_discriminator"] > 0) == (uses_creator and cfg.method.creator_adv)
   assert (m["gnorm_speaker"] > 0) == (not (cfg.method.bt or cfg.method.aps))
-  assert (m["gnorm_sampler"] > 0) == cfg.method.aps
+  assert ("gnorm_sampler" in m) == cfg.method.aps and m.get("gnorm_sampler", 1.0) > 0
 
 
 def test_bt_speaker_nll_keeps_training_the_speaker_on_labels_only(setup):
