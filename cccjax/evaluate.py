@@ -182,12 +182,14 @@ def keep_scores(lam: np.ndarray, mask: np.ndarray, truth: list[list[list[int]]])
 # Path sampler (APS)
 
 
-def make_aps_check(agents, teacher_horizon: int | None = None) -> Callable:
+def make_aps_check(agents, low_teacher_horizon: int) -> Callable:
   """(params, world, batch, key) -> dict of (B,) arrays: the follower's loss (teacher-forced CE
   summed over steps) on π_APS's path from each episode's start (`sampled`) and on the episode's
   own shortest path of the same length (`shortest`), both labelled by the speaker's greedy
   decoding, and the sampled paths' moves and target moves. Evaluation mode: no dropout, so
-  only the sampler's draw (`key`) is random. An adversarial sampler has sampled > shortest."""
+  only the sampler's draw (`key`) is random. An adversarial sampler has sampled > shortest.
+  The teacher runs for the paths' width, or `low_teacher_horizon` for a low-level follower (as
+  in training: its turns take steps)."""
   fol, spk = agents.follower, agents.speaker
 
   @functools.partial(jax.jit, compiler_options=xla.compiler_options())
@@ -198,9 +200,9 @@ def make_aps_check(agents, teacher_horizon: int | None = None) -> Callable:
     route = rollout.route_of_batch(world, both)
     mem, mask = spk.encode(params["speaker"], route.pano, route.act, route.mask)
     dec = spk.greedy(params["speaker"], mem, mask, both["tokens"].shape[1])
+    horizon = low_teacher_horizon if fol.low_level else both["path"].shape[1]
     ro = rollout.follow(fol, params["follower"], world, both, dec.tokens, dec.tok_mask,
-                        jax.random.key(0), "teacher", teacher_horizon or both["path"].shape[1],
-                        train=False)
+                        jax.random.key(0), "teacher", horizon, train=False)
     loss = losses.il_per_episode(ro)
     B = batch["scan"].shape[0]
     return dict(shortest=loss[:B], sampled=loss[B:], moves=paths.length - 1,

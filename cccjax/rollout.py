@@ -255,16 +255,14 @@ def moves_left(graphs, scan, start, steps: int, tol: float = 1e-3):
   viewpoint, capped at `steps`: `steps` rounds of relaxation over the shortest-path DAG of each
   start (an edge u -> v lies on a shortest path from s when d(s, u) + d(u, v) = d(s, v))."""
   B, N = scan.shape[0], graphs.nbr.shape[1]
-  s, u = scan[:, None, None], jnp.arange(N)[None, :, None]
-  nbr = graphs.nbr[s, u, jnp.arange(graphs.num_slots)]  # (B, N, K)
+  nbr = graphs.nbr[scan]  # (B, N, K)
+  at_nbr = lambda x: jnp.take_along_axis(x, nbr.reshape(B, -1), 1).reshape(nbr.shape)  # (B, N)
   d_start = graphs.dist[scan, start]  # (B, N)
-  d_nbr = jnp.take_along_axis(d_start[:, :, None], nbr.reshape(B, -1, 1), 1).reshape(nbr.shape)
-  dag = graphs.nbr_mask[s, u, jnp.arange(graphs.num_slots)] & (
-      jnp.abs(d_start[:, :, None] + graphs.dist[s, u, nbr] - d_nbr) <= tol)
+  d_edge = graphs.dist[scan[:, None, None], jnp.arange(N)[None, :, None], nbr]  # (B, N, K)
+  dag = graphs.nbr_mask[scan] & (jnp.abs(d_start[:, :, None] + d_edge - at_nbr(d_start)) <= tol)
 
   def relax(_, left):
-    after = jnp.take_along_axis(left, nbr.reshape(B, -1), 1).reshape(nbr.shape)
-    return jnp.max(jnp.where(dag, after + 1, 0), axis=-1)
+    return jnp.max(jnp.where(dag, at_nbr(left) + 1, 0), axis=-1)
 
   # A loop, not unrolled: XLA fused unrolled rounds into one gather chain, K^steps work.
   return jax.lax.fori_loop(0, steps, relax, jnp.zeros((B, N), jnp.int32))
@@ -293,7 +291,7 @@ def sample_paths(sampler: PathSampler, params, world: sim.World, batch: dict, ke
       (st, ss, prefix), (keys, t) = carry, xs
       obs = sim.observe(world, st)
       cand = g.nbr[st.scan, st.node]
-      allowed = (g.nbr_mask[st.scan, st.node] & teacher_extensions(g, st.scan, prefix, t, cand)
+      allowed = (obs.cand_mask[:, :K] & teacher_extensions(g, st.scan, prefix, t, cand)
                  & (jnp.take_along_axis(left, cand, 1) >= target[:, None] - t - 1))
       some = allowed.any(-1)
       running = ~st.stopped & (t < target) & some

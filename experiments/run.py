@@ -404,8 +404,7 @@ def _train_holding(args, cfg, data, mesh, workdir, t_start) -> dict:
       [jnp.isfinite(x).all() for x in jax.tree.leaves(p)])))
 
   if cfg.method.aps:  # is the sampler adversarial? (evaluate.make_aps_check)
-    aps_check = evaluate.make_aps_check(agents, s.low_teacher_horizon if cfg.follower ==
-                                        "seq2seq" else None)
+    aps_check = evaluate.make_aps_check(agents, s.low_teacher_horizon)
     aps_batch = unlabeled.take(np.arange(min(len(unlabeled), s.eval_batch)))
 
   def run_eval(st, step):

@@ -128,9 +128,10 @@ def test_aps_gradient_routing(aps_setup):
 
 @pytest.mark.slow
 def test_aps_check_scores_sampled_and_shortest_paths(aps_setup):
-  _, world, _, agents, state, unl = aps_setup
+  _, world, cfg, agents, state, unl = aps_setup
   b = unl.take(np.arange(16))
-  out = jax.device_get(evaluate.make_aps_check(agents)(state.params, world, b, jax.random.key(0)))
+  check = evaluate.make_aps_check(agents, cfg.s.low_teacher_horizon)
+  out = jax.device_get(check(state.params, world, b, jax.random.key(0)))
   assert all(np.isfinite(v).all() for v in out.values())
   assert (out["sampled"] > 0).all() and (out["shortest"] > 0).all()
   np.testing.assert_array_equal(out["target"], b["path_len"] - 1)
