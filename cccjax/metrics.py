@@ -184,8 +184,10 @@ def trajectories_from_rollout(index: GraphIndex, scan: Any, nodes: Any, valid: A
 
 
 def write_trajectories(path: str, instr_ids: Sequence[str],
-                       trajectories: Sequence[Sequence[Sequence[Any]]]) -> None:
-  """Writes the official evaluator's JSON (atomically: a crash never leaves half a file)."""
+                       trajectories: Sequence[Sequence[Sequence[Any]]],
+                       check: Callable[[str], Any] | None = None) -> None:
+  """Writes the official evaluator's JSON (atomically: a crash never leaves half a file);
+  `check(tmp_path)`, when given, validates the written file before it takes `path`'s place."""
   if len(instr_ids) != len(trajectories):
     raise ValueError(f"{path}: {len(instr_ids)} instr_ids but {len(trajectories)} trajectories")
   records = [dict(instr_id=str(i), trajectory=[[str(v), float(h), float(e)] for v, h, e in traj])
@@ -194,6 +196,12 @@ def write_trajectories(path: str, instr_ids: Sequence[str],
   tmp = f"{path}.tmp{os.getpid()}"
   with open(tmp, "w") as f:
     json.dump(records, f)
+  try:
+    if check is not None:
+      check(tmp)
+  except BaseException:
+    os.remove(tmp)
+    raise
   os.replace(tmp, path)
 
 
@@ -264,15 +272,11 @@ def _record_nodes(path: str, i: int, rec: Any, row_of: Mapping[str, int], seen: 
   return e, nodes
 
 
-def score_trajectory_file(path: str, episodes: Episodes, index: GraphIndex, dist_np: np.ndarray,
-                          *, nbr: np.ndarray, nbr_mask: np.ndarray
-                          ) -> tuple[dict[str, np.ndarray], dict[str, float]]:
-  """Validates and scores a trajectory file against a split with the jitted metrics.
-
-  dist_np: (S, N, N) graph distances; nbr, nbr_mask: (S, N, K) adjacency (the `load_graphs`
-  arrays), used to check that every move is a graph edge. Every instr_id of the split needs
-  exactly one trajectory. Returns (per-episode numpy arrays in `episodes` order, summary).
-  """
+def check_trajectory_file(path: str, episodes: Episodes, index: GraphIndex, *, nbr: np.ndarray,
+                          nbr_mask: np.ndarray) -> dict[int, list[int]]:
+  """Validates a trajectory file against a split (goals not needed: the R2R test server's
+  format check): one record per instr_id of the split, each a chain of graph edges (or stays)
+  from the episode's start. nbr, nbr_mask: (S, N, K) adjacency. -> episode row -> node indices."""
   records = _read_records(path)
   row_of = {iid: e for e, iid in enumerate(episodes.instr_ids)}
   nbr, nbr_mask = np.asarray(nbr), np.asarray(nbr_mask)
@@ -292,7 +296,16 @@ def score_trajectory_file(path: str, episodes: Episodes, index: GraphIndex, dist
   if missing:
     raise MetricsError(f"{path}: {len(missing)} instr_id(s) of the split have no trajectory"
                        f" (all are required), e.g. {missing[:5]}")
+  return found
 
+
+def score_trajectory_file(path: str, episodes: Episodes, index: GraphIndex, dist_np: np.ndarray,
+                          *, nbr: np.ndarray, nbr_mask: np.ndarray
+                          ) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+  """Validates (`check_trajectory_file`) and scores a trajectory file against a split with the
+  jitted metrics. dist_np: (S, N, N) graph distances. Returns (per-episode numpy arrays in
+  `episodes` order, summary)."""
+  found = check_trajectory_file(path, episodes, index, nbr=nbr, nbr_mask=nbr_mask)
   E = len(episodes)
   longest = max(len(v) for v in found.values())
   T1 = -(-longest // _PAD_MULTIPLE) * _PAD_MULTIPLE

@@ -26,3 +26,17 @@ def int_at_least(low: int):
 
   parse.__name__ = f"integer >= {low}"
   return parse
+
+
+def unit_float(text: str) -> float:
+  """An argparse type: a number in [0, 1]."""
+  try:
+    value = float(text)
+  except ValueError:
+    raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {text!r}") from None
+  if not 0.0 <= value <= 1.0:  # NaN fails too
+    raise argparse.ArgumentTypeError(f"expected a number in [0, 1], got {value}")
+  return value
+
+
+unit_float.__name__ = "number in [0, 1]"

@@ -4,11 +4,20 @@
       --out TRAJ.json --metrics-out M.json [--seed S]
   python -m experiments.eval --score TRAJ.json --data_dir DIR --split SPLIT --metrics-out M.json
   python -m experiments.eval --run RUN_DIR [--split SPLIT] [--checkpoint best|latest] \
-      [--out TRAJ.json] [--captions-out CAPTIONS.json] [--metrics-out M.json]
+      [--decode greedy|beam|pragmatic] [--beam W] [--alpha A] [--episodes N] \
+      [--out TRAJ.json] [--traversal-out TRAJ.json] [--captions-out CAPTIONS.json] \
+      [--metrics-out M.json]
 
 The metrics file is one JSON object: ne, sr, osr, spl, tl, ndtw, sdtw, cls, n (rates as fractions);
 with --run it also holds the speaker's scores under "speaker". --run rebuilds every agent from the
 run directory alone (its config.json and checkpoints) and evaluates them jitted.
+
+--decode beam runs a beam search of width W and takes the follower's best finished route;
+pragmatic rescores the candidates with the speaker, (1 - A) log P_f + A log P_s (both normalised);
+without --alpha, A is chosen on val_seen. --out holds the chosen routes, --traversal-out every
+viewpoint the search visited in order (the R2R leaderboard's rule for beam search: submit that
+one), whose length is reported as tl_traversal / spl_traversal. On a split without goals (R2R
+test) only the trajectory files are written, checked by the R2R format check first.
 """
 
 from __future__ import annotations
@@ -21,11 +30,13 @@ import sys
 import jax
 import numpy as np
 
-from cccjax import baselines, evaluate, metrics, sim, train
+from cccjax import baselines, beam, evaluate, metrics, sim, train
 from cccjax.data import dataset as dataset_lib
-from experiments.cli import DEFAULT_CACHE, UsageError, int_at_least
+from experiments.cli import DEFAULT_CACHE, UsageError, int_at_least, unit_float
 
 METRIC_KEYS = ("ne", "sr", "osr", "spl", "tl", "ndtw", "sdtw", "cls", "n")
+RUN_KEYS = ("decode", "beam", "alpha", "tl_traversal", "spl_traversal", "candidates", "oracle_sr",
+            "beam_sr", "val_seen_sr_by_alpha", "compile_s", "episodes_per_s")
 
 
 def parse_args(argv):
@@ -40,6 +51,14 @@ def parse_args(argv):
   p.add_argument("--checkpoint", choices=("best", "latest"), default="best")
   p.add_argument("--captions-out", dest="captions_out", help="speaker outputs, COCO-caption JSON")
   p.add_argument("--split", default="val_unseen")
+  p.add_argument("--decode", choices=("greedy", "beam", "pragmatic"), default="greedy",
+                 help="with --run: how the follower chooses its route")
+  p.add_argument("--beam", type=int_at_least(1), default=1, help="beam width W")
+  p.add_argument("--alpha", type=unit_float, help="speaker weight (pragmatic; default: chosen"
+                 " on val_seen)")
+  p.add_argument("--episodes", type=int_at_least(1), help="with --run: only the split's first N")
+  p.add_argument("--traversal-out", dest="traversal_out",
+                 help="with --run: the search's physical traversal, R2R trajectory JSON")
   p.add_argument("--out", help="trajectory file to write (with --agent)")
   p.add_argument("--metrics-out", dest="metrics_out", help="metrics JSON to write")
   p.add_argument("--seed", type=int_at_least(0), default=0)
@@ -54,7 +73,7 @@ def per_episode_metrics(ds: dataset_lib.Dataset, split: str, nodes, valid) -> di
 
 
 def write_metrics(path: str | None, summary: dict, extra=()) -> None:
-  out = {k: summary[k] for k in METRIC_KEYS + tuple(extra)}
+  out = {k: summary[k] for k in METRIC_KEYS + tuple(extra) if k in summary}
   print(json.dumps(out))
   if path:
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
@@ -106,23 +125,132 @@ def restore_run(run: str, splits, which: str = "best", data_dir: str | None = No
   return cfg, ds, agents, state, root
 
 
-def evaluate_run(args) -> dict:
+ALPHAS = tuple(round(a / 10, 1) for a in range(11))  # the grid α is chosen on
+
+
+def first(eps, n: int | None):
+  return eps if n is None or n >= len(eps) else eps.subset(np.arange(n))
+
+
+def timed_chunks(run, args, episodes, batch: int):
+  """Host arrays of `run` over the split in fixed batches, concatenated, and (compile s,
+  steady episodes/s): the first batch is run once before the timed pass."""
+  import time
+  idx0, _ = next(evaluate.chunks(len(episodes), batch))
+  t = time.perf_counter()
+  jax.block_until_ready(run(*args, episodes.take(idx0)))
+  compile_s = time.perf_counter() - t
+  outs, t = [], time.perf_counter()
+  for idx, real in evaluate.chunks(len(episodes), batch):
+    outs.append(jax.tree.map(lambda x: x[:real], jax.device_get(run(*args, episodes.take(idx)))))
+  rate = len(episodes) / (time.perf_counter() - t)
+  return jax.tree.map(lambda *x: np.concatenate(x), *outs), compile_s, rate
+
+
+def search_split(cfg, agents, state, world, eps, width: int, speaker: bool):
+  run = beam.make_beam_eval(agents.follower, agents.speaker, width, cfg.s.horizon)
+  sp = state.params["speaker"] if speaker else None
+  # Choice: the same number of rows per call at every width (the eval batch), one episode at least.
+  return timed_chunks(run, (state.params["follower"], sp, world), eps,
+                      max(1, cfg.s.eval_batch // width))
+
+
+def pick_rows(tree, pick):
+  r = np.arange(len(pick))
+  return jax.tree.map(lambda x: x[r, pick], tree)
+
+
+def choose_alpha(cfg, agents, state, world, seen, width: int) -> tuple[float, dict]:
+  """α of the best val_seen SR on the grid (the smallest on ties), and each α's SR."""
+  (c, per, f, s), _, _ = search_split(cfg, agents, state, world, seen, width, True)
+  srs = {a: float(pick_rows(per["success"], beam.choose(f, s, c.ok, a)).mean()) for a in ALPHAS}
+  return max(ALPHAS, key=lambda a: (srs[a], -a)), srs
+
+
+def traversals(ds, eps, c, pick):
+  """Each episode's physical traversal (node lists) and its length in metres."""
+  a = ds.arrays
+  nodes, lengths = [], []
+  for e in range(len(eps)):
+    s = int(eps.scan[e])
+    end = c.nodes[e, pick[e]][c.valid[e, pick[e]]][-1]
+    path, length = beam.traversal(a["dist"][s], a["next_hop"][s], a["nbr"][s], s, eps.start[e],
+                                  c.visited[e], c.visited_ok[e], end)
+    nodes.append(path)
+    lengths.append(length)
+  return nodes, np.asarray(lengths)
+
+
+def decode_follower(args, cfg, ds, agents, state, world, eps):
+  """(summary or None, trajectories, traversal trajectories or None) of the chosen decoding."""
+  has_goal = eps.has_goal
+  if args.decode == "greedy":
+    run = evaluate.make_follower_eval(agents.follower, cfg.s.horizon)
+    (per, nodes, views, valid), compile_s, rate = timed_chunks(
+        run, (state.params["follower"], world), eps, cfg.s.eval_batch)
+    h, e = evaluate.view_angles(views)
+    trajs = metrics.trajectories_from_rollout(ds.index, eps.scan, nodes, valid, h, e)
+    summary = dict(metrics.summarize(per), decode="greedy") if has_goal else None
+    if summary:
+      summary.update(tl_traversal=summary["tl"], spl_traversal=summary["spl"])
+    extra = dict(compile_s=compile_s, episodes_per_s=rate)
+    return (summary and dict(summary, **extra)), trajs, trajs
+  pragmatic = args.decode == "pragmatic"
+  alpha, srs = (args.alpha if pragmatic else 0.0), None
+  if pragmatic and alpha is None:
+    alpha, srs = choose_alpha(cfg, agents, state, world, first(ds.splits["val_seen"],
+                                                                 args.episodes), args.beam)
+  (c, per, f, s), compile_s, rate = search_split(cfg, agents, state, world, eps, args.beam,
+                                                 pragmatic)
+  pick = beam.choose(f, s, c.ok, alpha)
+  h, e = evaluate.view_angles(pick_rows(c.views, pick))
+  trajs = metrics.trajectories_from_rollout(ds.index, eps.scan, pick_rows(c.nodes, pick),
+                                            pick_rows(c.valid, pick), h, e)
+  walks, walk_len = traversals(ds, eps, c, pick)
+  vps = lambda e_, nodes: [[ds.index.viewpoints[int(eps.scan[e_])][n], 0.0, 0.0] for n in nodes]
+  walk_trajs = [vps(i, w) for i, w in enumerate(walks)]
+  if not has_goal:
+    return None, trajs, walk_trajs
+  chosen = pick_rows(per, pick)
+  summary = metrics.summarize(chosen)
+  d = ds.arrays["dist"][eps.scan, eps.start, eps.goal]
+  summary.update(
+      decode=args.decode, beam=args.beam, alpha=alpha, compile_s=compile_s, episodes_per_s=rate,
+      tl_traversal=float(walk_len.mean()),
+      spl_traversal=float((chosen["success"] * d / np.maximum(np.maximum(walk_len, d), 1e-9)).mean()),
+      candidates=float(c.ok.sum(1).mean()),
+      oracle_sr=float(np.where(c.ok, per["success"], 0).max(1).mean()))
+  if pragmatic:  # the same search's follower-only choice, for comparison
+    summary["beam_sr"] = float(pick_rows(per["success"], beam.choose(f, s, c.ok, 0.0)).mean())
+  if srs is not None:
+    summary["val_seen_sr_by_alpha"] = {str(a): v for a, v in srs.items()}
+  return summary, trajs, walk_trajs
+
+
+def evaluate_run(args) -> dict | None:
   """Rebuilds the agents of a run directory and evaluates them on one split."""
-  cfg, ds, agents, state, root = restore_run(args.run, [args.split], args.checkpoint,
+  splits = [args.split] + (["val_seen"] if args.decode == "pragmatic" and args.alpha is None
+                           else [])
+  cfg, ds, agents, state, root = restore_run(args.run, splits, args.checkpoint,
                                              args.data_dir, args.features, args.cache_dir)
   world = sim.make_world(ds.graphs(), ds.features)
-  eps = ds.splits[args.split]
-  s = cfg.s
-  summary, _, trajs = evaluate.evaluate_follower(
-      evaluate.make_follower_eval(agents.follower, s.horizon), state.params["follower"], world,
-      eps, s.eval_batch, ds.index)
-  if args.out:
-    metrics.write_trajectories(args.out, eps.instr_ids, trajs)
+  eps = first(ds.splits[args.split], args.episodes)
+  summary, trajs, walk_trajs = decode_follower(args, cfg, ds, agents, state, world, eps)
+  # The R2R format check (the test server's) before a file takes its name.
+  check = lambda path: metrics.check_trajectory_file(path, eps, ds.index, nbr=ds.arrays["nbr"],
+                                                     nbr_mask=ds.arrays["nbr_mask"])
+  for path, t in ((args.out, trajs), (args.traversal_out, walk_trajs)):
+    if path:
+      metrics.write_trajectories(path, eps.instr_ids, t, check=check)
+  if summary is None:
+    print(f"{cfg.preset} step {int(state.step)} on {args.split} ({len(eps)} episodes, no goals):"
+          f" trajectories written; score them on the R2R test server")
+    return None
   texts = evaluate.split_texts(os.path.join(root, "annotations", f"R2R_{args.split}.json"))
   scores, hyps = evaluate.evaluate_speaker(
       evaluate.make_speaker_eval(agents.speaker, train.decode_limit(ds.splits["train"].tokens)),
       state.params["speaker"], world,
-      eps, ds.vocab, s.eval_batch, texts)
+      eps, ds.vocab, cfg.s.eval_batch, texts)
   if args.captions_out:
     with open(args.captions_out, "w") as f:
       json.dump({p: [{"caption": h}] for p, h in sorted(hyps.items())}, f, indent=1)
@@ -139,7 +267,8 @@ def main(argv=None) -> int:
       from cccjax import text_metrics
       text_metrics.start_meteor()  # its tables load while the agents are rebuilt and compiled
       summary = evaluate_run(args)
-      write_metrics(args.metrics_out, summary, extra=("speaker",))
+      if summary is not None:
+        write_metrics(args.metrics_out, summary, extra=RUN_KEYS + ("speaker",))
       return 0
     if not args.data_dir:
       raise UsageError("--data_dir is required with --agent and --score")

@@ -344,6 +344,20 @@ def test_converted_store_of_every_real_scan_trains_a_run(tmp_path, capsys, r2r_d
   final = results["splits"]["val_seen"]["follower"]
   for k in ("sr", "spl", "ne", "tl"):
     assert rebuilt[k] == pytest.approx(final[k]), k
+  # A leaderboard submission for R2R test (no goals): every instruction, in the server's format
+  # (the eval script's format check ran before the file was written); with beam search, the
+  # physical traversal.
+  for extra in ([], ["--decode", "beam", "--beam", "2"]):
+    sub = tmp_path / "submit.json"
+    rc = eval_cli.main(["--run", str(run), "--checkpoint", "latest", "--split", "test",
+                        "--traversal-out" if extra else "--out", str(sub), *extra,
+                        "--cache_dir", str(tmp_path / "cache")])
+    assert rc == 0
+    records = json.loads(sub.read_text())
+    assert len(records) == 4173 and len({r["instr_id"] for r in records}) == 4173
+    assert all(set(r) == {"instr_id", "trajectory"} and r["trajectory"] for r in records)
+    assert all(isinstance(v, str) and isinstance(h, float) and isinstance(e, float)
+               for r in records for v, h, e in r["trajectory"])
 
 
 # --- output safety ----------------------------------------------------------------------------

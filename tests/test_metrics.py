@@ -390,6 +390,25 @@ def test_trajectories_from_rollout_round_trip(tiny, tmp_path):
   np.testing.assert_array_equal(per["steps"], b["path_len"])  # one turn in place counts
 
 
+def test_a_file_failing_the_format_check_is_never_written(tiny, tmp_path):
+  # The submission path (experiments.eval --out on a split without goals): the check runs on
+  # the written file before it takes its name.
+  arrays, index, eps = tiny
+  check = lambda p: metrics.check_trajectory_file(p, eps, index, nbr=arrays["nbr"],
+                                                  nbr_mask=arrays["nbr_mask"])
+  good = [[[index.viewpoints[int(eps.scan[e])][int(eps.start[e])], 0.0, 0.0]]
+          for e in range(len(eps))]
+  path = tmp_path / "submit.json"
+  metrics.write_trajectories(str(path), eps.instr_ids, good, check=check)
+  assert len(json.loads(path.read_text())) == len(eps)
+  path.unlink()
+  bad = [list(t) for t in good]
+  bad[0] = bad[0] + [["L3", 0.0, 0.0]]  # L0 -> L3 is not an edge
+  with pytest.raises(metrics.MetricsError, match=r"record 0 .*not an edge"):
+    metrics.write_trajectories(str(path), eps.instr_ids, bad, check=check)
+  assert not path.exists() and not list(tmp_path.iterdir())  # no temporary file left either
+
+
 # ---------------------------------------------------------------------------------------------
 # Real R2R.
 

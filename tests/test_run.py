@@ -152,6 +152,37 @@ def test_eval_rebuilds_agents_from_the_run_directory(uninterrupted, tmp_path, ca
 
 
 @shares_the_run
+def test_eval_pragmatic_writes_routes_and_traversals_that_score_as_reported(uninterrupted,
+                                                                            tmp_path):
+  ref, base, _ = uninterrupted
+  out, walk, met = tmp_path / "route.json", tmp_path / "walk.json", tmp_path / "m.json"
+  rc = eval_cli.main(["--run", str(ref), "--split", "val_unseen", "--checkpoint", "latest",
+                      "--decode", "pragmatic", "--beam", "3", "--out", str(out),
+                      "--traversal-out", str(walk), "--metrics-out", str(met),
+                      "--cache_dir", str(base / "cache")])
+  assert rc == 0
+  m = json.loads(met.read_text())
+  assert m["decode"] == "pragmatic" and m["beam"] == 3 and 0 <= m["alpha"] <= 1
+  assert set(m["val_seen_sr_by_alpha"]) == {str(a) for a in eval_cli.ALPHAS}
+  assert m["sr"] <= m["oracle_sr"] + 1e-6 and m["tl_traversal"] >= m["tl"] - 1e-4
+  data_dir = json.loads((ref / "config.json").read_text())["data"]["root"]
+  for path, tl in ((out, m["tl"]), (walk, m["tl_traversal"])):
+    assert eval_cli.main(["--score", str(path), "--data_dir", data_dir, "--split", "val_unseen",
+                          "--metrics-out", str(tmp_path / "s.json"),
+                          "--cache_dir", str(base / "cache")]) == 0
+    s = json.loads((tmp_path / "s.json").read_text())
+    assert s["sr"] == pytest.approx(m["sr"]) and s["tl"] == pytest.approx(tl, rel=1e-5)
+
+
+def test_eval_decoding_options_are_checked(tmp_path, capsys):
+  for bad, why in ((["--beam", "0"], "integer >= 1"), (["--alpha", "1.5"], "[0, 1]"),
+                   (["--alpha", "nan"], "[0, 1]"), (["--decode", "sample"], "invalid choice")):
+    with pytest.raises(SystemExit) as exit_:
+      eval_cli.main(["--run", str(tmp_path), *bad])
+    assert exit_.value.code == 2 and why in capsys.readouterr().err
+
+
+@shares_the_run
 def test_best_val_unseen_checkpoint_is_scored_on_the_test_split(uninterrupted, tmp_path):
   ref, base, _ = uninterrupted
   results = json.loads((ref / "results.json").read_text())

@@ -43,6 +43,12 @@ class Episodes:
   def __len__(self) -> int:
     return len(self.instr_ids)
 
+  def subset(self, idx) -> "Episodes":
+    """The episodes at `idx`, as a split of their own."""
+    idx = np.asarray(idx)
+    return dataclasses.replace(self, instr_ids=tuple(self.instr_ids[i] for i in idx),
+                               **{k: v[idx] for k, v in self.take(idx).items()})
+
   def take(self, idx) -> dict[str, np.ndarray]:
     """A batch as a dict of arrays (what the simulator and agents take)."""
     idx = np.asarray(idx)
