@@ -52,6 +52,8 @@ def parse_args(argv):
   p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
                  help="config overrides, e.g. --set lr=3e-4 w_cycle=0.5")
   p.add_argument("--no-progress", dest="progress", action="store_false")
+  p.add_argument("--no-tensorboard", dest="tensorboard", action="store_false",
+                 help="do not write TensorBoard scalars (default: RUN_DIR/tensorboard)")
   g = p.add_argument_group("many machines (jax.distributed; one process per machine)")
   g.add_argument("--coordinator_address", help="host:port of process 0, e.g. 10.0.0.1:12355")
   g.add_argument("--num_processes", type=int_at_least(1), help="processes in all")
@@ -255,12 +257,60 @@ def hold_run_dir(workdir: str) -> RunLock | None:
   return lock
 
 
-class MetricsLog:
-  """metrics.jsonl; on resume, entries after the restored step are dropped (they are redone).
-  With `writer=False` (every process but 0) it reads and writes nothing."""
+def scalars(row: dict, prefix: str = "") -> dict[str, float]:
+  """A metrics row's numbers by TensorBoard tag: train/<term> for a training row, <split>/<metric>
+  (and aps/<value>) for an evaluation."""
+  if not prefix:
+    prefix = "train/" if row.get("kind") == "train" else ""
+  out = {}
+  for k, v in row.items():
+    if k in ("step", "kind"):
+      continue
+    if isinstance(v, dict):
+      out.update(scalars(v, f"{prefix}{k}/"))
+    elif isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v):
+      out[prefix + k] = float(v)
+  return out
 
-  def __init__(self, path: str, keep_until: int, writer: bool = True):
-    self.path, self.writer = path, writer
+
+class ScalarBoard:
+  """A TensorBoard event file of scalars, each event on disk when `write` returns (tensorboardX's
+  SummaryWriter queues events for a thread, and its flush does not wait for them: a killed run
+  would lose them). purge_step: a resumed run's first step; TensorBoard hides what an earlier
+  writer logged from there on, as the run redoes it."""
+
+  def __init__(self, logdir: str, purge_step: int | None = None):
+    from tensorboardX.event_file_writer import EventsWriter
+    from tensorboardX.proto.event_pb2 import Event, SessionLog
+    os.makedirs(logdir, exist_ok=True)
+    self._event = Event
+    self._file = EventsWriter(os.path.join(logdir, "events"), f".{os.getpid()}")
+    if purge_step is not None:
+      self._file.write_event(Event(step=purge_step, wall_time=time.time(),
+                                   session_log=SessionLog(status=SessionLog.START)))
+    self._file.flush()
+
+  def write(self, step: int, values: dict[str, float]) -> None:
+    from tensorboardX.summary import scalar
+    from tensorboardX.proto.summary_pb2 import Summary
+    summary = Summary(value=[v for tag, x in values.items() for v in scalar(tag, x).value])
+    self._file.write_event(self._event(step=step, wall_time=time.time(), summary=summary))
+    self._file.flush()
+
+  def close(self) -> None:
+    self._file.close()
+
+
+class MetricsLog:
+  """metrics.jsonl, and its numbers as TensorBoard scalars in `tensorboard_dir`; on resume,
+  entries after the restored step are dropped (they are redone; TensorBoard hides the old ones
+  from that step on). With `writer=False` (every process but 0) it reads and writes nothing."""
+
+  def __init__(self, path: str, keep_until: int, writer: bool = True,
+               tensorboard_dir: str | None = None):
+    self.path, self.writer, self.board = path, writer, None
+    if writer and tensorboard_dir:
+      self.board = ScalarBoard(tensorboard_dir, purge_step=keep_until + 1 if keep_until else None)
     rows = []
     if writer and os.path.exists(path):
       with open(path) as f:
@@ -284,6 +334,12 @@ class MetricsLog:
       f.write(json.dumps(row, sort_keys=True) + "\n")
       f.flush()
       os.fsync(f.fileno())
+    if self.board is not None:
+      self.board.write(row["step"], scalars(row))
+
+  def close(self) -> None:
+    if self.board is not None:
+      self.board.close()
 
 
 def _floats(d: dict) -> dict:
@@ -383,7 +439,9 @@ def _train_holding(args, cfg, data, mesh, workdir, t_start) -> dict:
   if restored is not None:
     state = restored
   start = int(state.step)
-  log = MetricsLog(os.path.join(workdir, "metrics.jsonl"), keep_until=start, writer=primary)
+  log = MetricsLog(os.path.join(workdir, "metrics.jsonl"), keep_until=start, writer=primary,
+                   tensorboard_dir=os.path.join(workdir, "tensorboard") if args.tensorboard
+                   else None)
   best_sr = max([r["val_unseen"]["sr"] for r in log.rows if r["kind"] == "eval"], default=-1.0)
   best_sr = float(parallel.broadcast(best_sr))  # only process 0 has read the log
   say = print if primary else (lambda *a, **k: None)
@@ -466,6 +524,7 @@ def _train_holding(args, cfg, data, mesh, workdir, t_start) -> dict:
       latest.save(state, done)
       last_good = done
   bar.close()
+  log.close()
   latest.close()
   best.close()
   results = None

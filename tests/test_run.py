@@ -87,6 +87,44 @@ def test_a_second_run_on_a_live_directory_exits_2(uninterrupted):
   assert len({(r["step"], r["kind"]) for r in rows}) == len(rows)  # every row written once
 
 
+def read_scalars(logdir) -> dict:
+  """tag -> [(step, value)] from a directory's TensorBoard event files (TFRecord framing, the
+  Event protos tensorboardX ships: no TensorFlow)."""
+  import struct
+  from tensorboardX.proto import event_pb2
+  out = {}
+  for name in sorted(os.listdir(logdir)):
+    data = (logdir / name).read_bytes()
+    i = 0
+    while i < len(data):
+      (n,) = struct.unpack("<Q", data[i:i + 8])
+      event = event_pb2.Event.FromString(data[i + 12:i + 12 + n])
+      i += 12 + n + 4
+      if event.HasField("session_log") and event.session_log.status == event.session_log.START:
+        # A resumed run's purge (SummaryWriter(purge_step=...)): TensorBoard hides what the
+        # killed run wrote from that step on.
+        out = {t: [(s, v) for s, v in sv if s < event.step] for t, sv in out.items()}
+      for v in event.summary.value:
+        out.setdefault(v.tag, []).append((event.step, v.simple_value))
+  return out
+
+
+@shares_the_run
+def test_tensorboard_scalars_mirror_the_metrics_log(uninterrupted):
+  ref, _, _ = uninterrupted
+  board = read_scalars(ref / "tensorboard")
+  rows = [json.loads(line) for line in (ref / "metrics.jsonl").read_text().splitlines()]
+  train = [r for r in rows if r["kind"] == "train"]
+  evals = [r for r in rows if r["kind"] == "eval"]
+  assert train and evals
+  assert board["train/loss"] == [(r["step"], pytest.approx(r["loss"])) for r in train]
+  assert [s for s, _ in board["train/il"]] == [r["step"] for r in train]
+  for split in ("val_seen", "val_unseen"):
+    assert board[f"{split}/sr"] == [(r["step"], pytest.approx(r[split]["sr"])) for r in evals]
+    assert len(board[f"{split}/spl"]) == len(evals)
+  assert all(tag.split("/")[0] in ("train", "val_seen", "val_unseen") for tag in board)
+
+
 @shares_the_run
 def test_resume_after_sigkill_is_bitwise_identical(uninterrupted, tiny_world_dir):
   ref, base, _ = uninterrupted
@@ -111,6 +149,7 @@ def test_resume_after_sigkill_is_bitwise_identical(uninterrupted, tiny_world_dir
   assert "resuming" in out.stdout
   assert (workdir / "metrics.jsonl").read_text() == (ref / "metrics.jsonl").read_text()
   assert (workdir / "results.json").read_text() == (ref / "results.json").read_text()
+  assert read_scalars(workdir / "tensorboard") == read_scalars(ref / "tensorboard")
   import jax
   from cccjax import checkpoint, config, train
   from cccjax.data import dataset
