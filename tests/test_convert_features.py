@@ -466,3 +466,91 @@ def test_module_entry_point(small):
                          out, "--dim", "8", "--no-progress"], cwd=ROOT, capture_output=True,
                         text=True, timeout=60)
   assert proc.returncode == 2 and "already exists" in proc.stderr
+
+
+# --- HDF5 input (the HAMT/DUET layout) --------------------------------------------------------
+
+def write_hdf5(path, items: dict[str, np.ndarray]) -> str:
+  import h5py
+  with h5py.File(path, "w") as f:
+    for name, x in items.items():
+      if x is None:
+        f.create_group(name)
+      else:
+        f.create_dataset(name, data=x)
+  return str(path)
+
+
+def test_hdf5_round_trip_infers_the_dim(tmp_path, capsys):
+  keys = [("17DRP5sb8fy", "0" * 31 + str(i)) for i in range(3)] + [("gZ6f7yhEvPG", "f" * 32)]
+  rows = [x.astype(np.float16) for x in random_rows(keys, 512, seed=2)]
+  h5 = write_hdf5(tmp_path / "vit.hdf5", {f"{s}_{v}": x for (s, v), x in zip(keys, rows)})
+  out = str(tmp_path / "store")
+  rc, stdout, err = convert(capsys, "--hdf5", h5, "--out", out)
+  assert rc == 0, err
+  store = open_store(out)
+  assert store.features.dtype == np.float16 and store.features.shape == (4, 36, 512)
+  for (s, v), x in zip(keys, rows):
+    np.testing.assert_array_equal(store.features[store.lookup(s, v)], x)
+  assert "dim:          512" in stdout and leftovers(tmp_path) == ["store", "vit.hdf5"]
+
+
+@pytest.mark.parametrize("case, why", [
+    ("name", "dataset 'scanAa0': the name is not '<scan>_<viewpoint>'"),
+    ("shape", "dataset 'scanA_a1', field 'shape': (36, 7), expected (36, 8)"),
+    ("views", "dataset 'scanA_a1', field 'shape': (35, 8), expected (36, 8)"),
+    ("group", "dataset 'scanA_a1': a group"),
+    ("dtype", "dataset 'scanA_a1', field 'dtype': int32"),
+    ("nan", "dataset 'scanA_a1', field 'values' (scanA/a1): 36 non-finite value(s), first nan"
+            " at view 0, index 3"),
+    ("range", "dataset 'scanA_a1', field 'values' (scanA/a1): value 100000 at view 0, index 3"
+              " exceeds the float16 range"),
+    ("coverage", "1 included viewpoint(s) of the graphs have no row: scanB/b1"),
+])
+def test_bad_hdf5_exits_2_naming_file_dataset_and_field(tmp_path, capsys, case, why):
+  x = random_rows([0], 8)[0]
+  items = {"scanA_a0": x, "scanA_a1": x, "scanB_b0": x, "scanB_b1": x}
+  if case == "name":
+    items["scanAa0"] = items.pop("scanA_a0")
+  bad = {"shape": x[:, :7], "views": x[:35], "group": None, "dtype": x.astype(np.int32),
+         "nan": np.where(np.arange(8) == 3, np.nan, x), "range": np.where(np.arange(8) == 3, 1e5, x)}
+  if case in bad:
+    items["scanA_a1"] = bad[case]
+  if case == "coverage":
+    del items["scanB_b1"]
+  graphs = tmp_path / "graphs"
+  write_graph(graphs, "scanA", ["a0", "a1"])
+  write_graph(graphs, "scanB", ["b0", "b1"])
+  h5 = write_hdf5(tmp_path / "f.hdf5", items)
+  rc, _, err = convert(capsys, "--hdf5", h5, "--out", str(tmp_path / "s"), "--connectivity",
+                       str(graphs))
+  assert rc == 2 and h5 in err and why in err, err
+  assert not os.path.exists(tmp_path / "s") and leftovers(tmp_path) == ["f.hdf5"]
+
+
+@pytest.mark.slow
+def test_converted_768_dim_hdf5_store_trains_a_run(tmp_path, capsys, tiny_world_dir):
+  # CLIP/ViT-size features of every viewpoint of the synthetic world, in HDF5, converted and
+  # trained on: the models take any feature dim.
+  from experiments import run as run_cli
+  conn = os.path.join(tiny_world_dir, "connectivity")
+  items = {}
+  rng = np.random.default_rng(0)
+  for name in sorted(n for n in os.listdir(conn) if n.endswith("_connectivity.json")):
+    with open(os.path.join(conn, name)) as f:
+      for r in json.load(f):
+        if r["included"]:
+          scan = name[:-len("_connectivity.json")]
+          items[f"{scan}_{r['image_id']}"] = rng.standard_normal((36, 768)).astype(np.float16)
+  h5 = write_hdf5(tmp_path / "clip.hdf5", items)
+  store = str(tmp_path / "store")
+  rc, _, err = convert(capsys, "--hdf5", h5, "--out", store, "--connectivity", conn)
+  assert rc == 0, err
+  run = tmp_path / "run"
+  rc = run_cli.main(["--preset", "sf_base", "--scale", "smoke", "--steps", "2", "--data_dir",
+                     tiny_world_dir, "--features", store, "--workdir", str(run), "--cache_dir",
+                     str(tmp_path / "cache"), "--no-progress"])
+  assert rc == 0
+  assert json.loads((run / "config.json").read_text())["feature_dim"] == 768
+  results = json.loads((run / "results.json").read_text())
+  assert results["splits"]["val_unseen"]["follower"]["n"] > 0

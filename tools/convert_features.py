@@ -9,6 +9,14 @@ constant memory: pass 1 reads only the ids and small fields (field count, image 
 duplicates, coverage of the graphs), so bad input fails before the slow part; pass 2 decodes one
 row at a time into a preallocated memory-mapped array (`StoreWriter`). Rows keep the TSV order.
 
+  python -m tools.convert_features --hdf5 vit_features.hdf5 --out data/features/vit \
+      --connectivity data/r2r/connectivity
+
+The HDF5 layout of HAMT/DUET: one dataset per "<scan>_<viewpoint>" name, of shape (36, D) in
+float16/float32 (D = 512 or 768 for CLIP/ViT, 2048 for ResNet; read from the first dataset unless
+--dim is given). It is read one dataset at a time, with the TSV's checks (names, shapes, NaN/inf,
+float16 range, coverage of the graphs); rows keep the file's name order.
+
 Exit codes: 0 converted; 2 bad input, bad arguments or a refused output path. On exit 2 nothing is
 left behind and an existing store at --out is untouched.
 """
@@ -158,18 +166,23 @@ def decode_features(path: str, header: RowHeader, text: bytes, dim: int,
     raise ConversionError(
         f"{where} ({header.key}): decoded to {len(raw)} bytes, expected {NUM_VIEWS} x {dim}"
         f" float32 = {expected}{hint}")
-  values = np.frombuffer(raw, dtype="<f4").reshape(NUM_VIEWS, dim)
+  return check_values(where, header.key, np.frombuffer(raw, dtype="<f4").reshape(NUM_VIEWS, dim),
+                      dtype)
+
+
+def check_values(where: str, k: str, values: np.ndarray, dtype: str) -> np.ndarray:
+  """Raises ConversionError on a NaN/inf or (for a float16 store) a value past float16's range."""
   peak = float(np.max(np.abs(values)))  # nan and inf propagate, so one reduction checks both
   if not np.isfinite(peak):
     bad = ~np.isfinite(values)
     view, i = np.argwhere(bad)[0]
     raise ConversionError(
-        f"{where} ({header.key}): {int(bad.sum())} non-finite value(s), first {values[view, i]}"
+        f"{where} ({k}): {int(bad.sum())} non-finite value(s), first {values[view, i]}"
         f" at view {view}, index {i}")
   if dtype == "float16" and peak > FLOAT16_MAX:
     view, i = np.argwhere(np.abs(values) > FLOAT16_MAX)[0]
     raise ConversionError(
-        f"{where} ({header.key}): value {values[view, i]:g} at view {view}, index {i} exceeds the"
+        f"{where} ({k}): value {values[view, i]:g} at view {view}, index {i} exceeds the"
         f" float16 range (|x| <= {FLOAT16_MAX:g}); convert with --dtype float32")
   return values
 
@@ -185,7 +198,7 @@ def iter_rows(path: str, dim: int, dtype: str = "float32"
 class Plan:
   """What pass 1 decided: which lines become which store rows, and what it warns about."""
   rows_read: int
-  lines: list[int]  # TSV line of each store row, in order
+  lines: list  # TSV line (or HDF5 dataset name) of each store row, in order
   keys: list[str]
   warnings: list[str]
 
@@ -229,13 +242,21 @@ def plan_rows(path: str, dim: int, included: dict[str, frozenset[str]] | None,
       keys.append(k)
   if not first_line:
     raise ConversionError(f"{path}: no rows")
+  return Plan(rows_read=len(first_line), lines=lines, keys=keys,
+              warnings=_coverage(path, set(first_line), unknown, included, allow_missing, keys))
+
+
+def _coverage(path: str, seen: set[str], unknown: list[str],
+              included: dict[str, frozenset[str]] | None, allow_missing: bool,
+              keys: list[str]) -> list[str]:
+  """The findings of a comparison with the graphs: an error unless `allow_missing`."""
   findings = []
   if unknown:
     findings.append(f"{len(unknown)} row(s) whose viewpoint the graphs do not know"
                     f"{' (skipped)' if allow_missing else ''}: {_examples(unknown)}")
   if included is not None:
     missing = [key(s, v) for s in sorted(included) for v in sorted(included[s])
-               if key(s, v) not in first_line]
+               if key(s, v) not in seen]
     if missing:
       findings.append(f"{len(missing)} included viewpoint(s) of the graphs have no row: "
                       f"{_examples(missing)}")
@@ -244,7 +265,7 @@ def plan_rows(path: str, dim: int, included: dict[str, frozenset[str]] | None,
                           + "\n(pass --allow-missing to skip unknown rows and only warn)")
   if not keys:
     raise ConversionError(f"{path}: no row is left to write")
-  return Plan(rows_read=len(first_line), lines=lines, keys=keys, warnings=findings)
+  return findings
 
 
 def write_rows(path: str, plan: Plan, writer: StoreWriter, dim: int, progress: bool = True) -> None:
@@ -261,6 +282,70 @@ def write_rows(path: str, plan: Plan, writer: StoreWriter, dim: int, progress: b
         bar.update(1)
   if j != len(plan.keys):
     raise ConversionError(f"{path}: file changed during conversion ({j} of {len(plan.keys)} rows)")
+
+
+def _open_hdf5(path: str):
+  import h5py  # only HDF5 input needs it
+  try:
+    return h5py.File(path, "r")
+  except OSError as e:
+    raise ConversionError(f"{path}: not a readable HDF5 file ({e})") from None
+
+
+def _hdf5_name(path: str, name: str) -> tuple[str, str]:
+  """(scan, viewpoint) of a dataset named "<scan>_<viewpoint>" (scan ids have no '_')."""
+  scan, sep, viewpoint = name.partition("_")
+  if not (sep and _ID.fullmatch(scan.encode()) and _ID.fullmatch(viewpoint.encode())):
+    raise ConversionError(f"{path}: dataset {name!r}: the name is not '<scan>_<viewpoint>'"
+                          " (ids of letters, digits, '_' or '-')")
+  return scan, viewpoint
+
+
+def plan_hdf5(path: str, dim: int | None, included: dict[str, frozenset[str]] | None,
+              allow_missing: bool) -> tuple[Plan, int]:
+  """Pass 1 over an HDF5 file: names, shapes and dtypes (no feature is read), coverage; the
+  plan and the feature dim (the first dataset's, unless `dim` is given)."""
+  import h5py
+  lines, keys, unknown, seen = [], [], [], set()
+  with _open_hdf5(path) as f:
+    for name in f:
+      obj = f[name]
+      where = f"{path}: dataset {name!r}"
+      if not isinstance(obj, h5py.Dataset):
+        raise ConversionError(f"{where}: a group, expected a ({NUM_VIEWS}, D) dataset")
+      scan, viewpoint = _hdf5_name(path, name)
+      if dim is None and len(obj.shape) == 2:
+        dim = int(obj.shape[1])
+      if obj.shape != (NUM_VIEWS, dim):
+        raise ConversionError(f"{where}, field 'shape': {obj.shape}, expected ({NUM_VIEWS}, {dim})"
+                              + ("" if len(obj.shape) != 2 or obj.shape[0] != NUM_VIEWS else
+                                 "; every dataset needs the same D (pass --dim to choose it)"))
+      if obj.dtype.kind != "f":
+        raise ConversionError(f"{where}, field 'dtype': {obj.dtype}, expected float16 or float32")
+      k = key(scan, viewpoint)
+      seen.add(k)
+      if included is not None and viewpoint not in included.get(scan, ()):
+        why = ("scan has no navigation graph" if scan not in included
+               else "not an included viewpoint of the scan")
+        unknown.append(f"dataset {name} ({why})")
+        continue
+      lines.append(name)
+      keys.append(k)
+  if not seen:
+    raise ConversionError(f"{path}: no datasets")
+  findings = _coverage(path, seen, unknown, included, allow_missing, keys)
+  return Plan(rows_read=len(seen), lines=lines, keys=keys, warnings=findings), dim
+
+
+def write_hdf5(path: str, plan: Plan, writer: StoreWriter, progress: bool = True) -> None:
+  """Pass 2: one dataset in memory at a time, checked, into the writer."""
+  with _open_hdf5(path) as f, tqdm(total=len(plan.keys), unit="row", desc="pass 2/2 features",
+                                    file=sys.stderr, disable=not progress) as bar:
+    for name, k in zip(plan.lines, plan.keys):
+      values = np.asarray(f[name][()], np.float32)
+      writer.append(check_values(f"{path}: dataset {name!r}, field 'values'", k, values,
+                                 writer.dtype.name))
+      bar.update(1)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -300,20 +385,26 @@ def _dir_bytes(path: str) -> int:
   return sum(os.path.getsize(os.path.join(path, f)) for f in os.listdir(path))
 
 
-def convert(tsv: str, out: str, connectivity: str | None = None, dtype: str = "float16",
-            dim: int = 2048, overwrite: bool = False, allow_missing: bool = False,
-            progress: bool = True) -> Report:
-  """Converts `tsv` into a store at `out`; raises ConversionError / FeatureStoreError."""
+def convert(tsv: str | None, out: str, connectivity: str | None = None, dtype: str = "float16",
+            dim: int | None = 2048, overwrite: bool = False, allow_missing: bool = False,
+            progress: bool = True, hdf5: str | None = None) -> Report:
+  """Converts `tsv` (or `hdf5`) into a store at `out`; raises ConversionError /
+  FeatureStoreError. dim None: the HDF5 file's own (a TSV needs it)."""
   start = time.perf_counter()
   if dtype not in STORE_DTYPES:
     raise ConversionError(f"--dtype {dtype!r}: expected one of {STORE_DTYPES}")
-  if dim <= 0:
+  if dim is not None and dim <= 0:
     raise ConversionError(f"--dim {dim}: must be positive")
-  if not os.path.isfile(tsv):
-    raise ConversionError(f"{tsv}: TSV file not found")
+  src = hdf5 or tsv
+  if not os.path.isfile(src):
+    raise ConversionError(f"{src}: {'HDF5' if hdf5 else 'TSV'} file not found")
   check_store_target(out, overwrite)  # refuse a taken output before the slow passes
   included = _included_viewpoints(connectivity) if connectivity is not None else None
-  plan = plan_rows(tsv, dim, included, allow_missing, progress)
+  if hdf5:
+    plan, dim = plan_hdf5(hdf5, dim, included, allow_missing)
+  else:
+    dim = 2048 if dim is None else dim
+    plan = plan_rows(tsv, dim, included, allow_missing, progress)
   for w in plan.warnings:
     print(f"convert_features: warning: {w}", file=sys.stderr)
   parent = os.path.dirname(os.path.abspath(out))
@@ -321,10 +412,14 @@ def convert(tsv: str, out: str, connectivity: str | None = None, dtype: str = "f
   free = shutil.disk_usage(parent if os.path.isdir(parent) else ".").free
   if free < needed:
     raise ConversionError(f"{out}: needs {_human(needed)} but only {_human(free)} is free")
-  source = f"{os.path.basename(tsv)} (official TSV) via tools.convert_features"
+  source = (f"{os.path.basename(hdf5)} (HDF5, one dataset per viewpoint)" if hdf5 else
+            f"{os.path.basename(tsv)} (official TSV)") + " via tools.convert_features"
   with StoreWriter(out, plan.keys, dim=dim, dtype=dtype, source=source,
                    overwrite=overwrite) as writer:
-    write_rows(tsv, plan, writer, dim, progress)
+    if hdf5:
+      write_hdf5(hdf5, plan, writer, progress)
+    else:
+      write_rows(tsv, plan, writer, dim, progress)
     writer.commit()
   return Report(out=out, rows_read=plan.rows_read, rows_written=len(plan.keys), dtype=dtype,
                 dim=dim, bytes_on_disk=_dir_bytes(out), seconds=time.perf_counter() - start,
@@ -334,11 +429,14 @@ def convert(tsv: str, out: str, connectivity: str | None = None, dtype: str = "f
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
   p = argparse.ArgumentParser(prog="python -m tools.convert_features", description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
-  p.add_argument("--tsv", required=True, help="official image-feature TSV (no header)")
+  src = p.add_mutually_exclusive_group(required=True)
+  src.add_argument("--tsv", help="official image-feature TSV (no header)")
+  src.add_argument("--hdf5", help="HDF5 file of (36, D) datasets named <scan>_<viewpoint>")
   p.add_argument("--out", required=True, help="store directory to create")
   p.add_argument("--connectivity", help="connectivity dir: check rows against included viewpoints")
   p.add_argument("--dtype", choices=STORE_DTYPES, default="float16", help="store dtype")
-  p.add_argument("--dim", type=int_at_least(1), default=2048, help="feature dim per view (2048: ResNet-152)")
+  p.add_argument("--dim", type=int_at_least(1),
+                 help="feature dim per view (TSV default 2048: ResNet-152; HDF5: the file's)")
   p.add_argument("--overwrite", action="store_true", help="replace an existing store at --out")
   p.add_argument("--allow-missing", action="store_true",
                  help="graph coverage gaps become warnings; rows unknown to the graphs are skipped")
@@ -354,7 +452,7 @@ def main(argv: Sequence[str] | None = None) -> int:
   try:
     report = convert(args.tsv, args.out, connectivity=args.connectivity, dtype=args.dtype,
                      dim=args.dim, overwrite=args.overwrite, allow_missing=args.allow_missing,
-                     progress=not args.no_progress)
+                     progress=not args.no_progress, hdf5=args.hdf5)
   except FeatureStoreError as e:
     hint = " (pass --overwrite to replace it)" if "already exists" in str(e) else ""
     print(f"convert_features: error: {e}{hint}", file=sys.stderr)
