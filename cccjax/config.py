@@ -206,6 +206,9 @@ class Config:
   # "unrelated": every episode's instruction is replaced by another episode's of the same split
   # (a grounding check: the follower must then fail).
   instructions: str = "paired"
+  # experiments.run --aug FILE: the unlabeled batch is an augmentation file's labelled paths, and
+  # the follower also trains on their instructions (IL weighted il_weight_aug, EnvDrop's --aug).
+  aug_labels: bool = False
 
   def __post_init__(self):
     _check_fields(self, _BOUNDS, "config field")
@@ -245,7 +248,10 @@ class Config:
     return min(self.s.pretrain_steps, self.num_steps // 3)
 
   def to_json(self) -> dict[str, Any]:
-    return dataclasses.asdict(self)
+    d = dataclasses.asdict(self)
+    if not d["aug_labels"]:  # added later: written only when set, so older runs still resume
+      del d["aug_labels"]
+    return d
 
   @staticmethod
   def from_json(d: Mapping[str, Any]) -> "Config":

@@ -366,7 +366,12 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
       aux["aps"] = losses.aps_loss(paths.logp, paths.mask, reward, base)
       aux.update(aps_reward=reward.mean(), aps_moves=paths.mask.sum(0).mean(), score_p=reward)
       total += cfg.w_aps * aux["aps"]
-    if method.bt or method.aps:
+    if cfg.aug_labels:  # an augmentation file's paths with its own instructions (run --aug)
+      th = teacher_horizon or unl["path"].shape[1]
+      ro = rollout.follow(fol, params["follower"], world, unl, unl["tokens"],
+                          unl["tokens"] != PAD, k(23), "teacher", th)
+      aux["il_aug"] = losses.il_loss(ro)
+    if method.bt or method.aps or cfg.aug_labels:
       total += cfg.il_weight_aug * aux["il_aug"]
       if cfg.rl:
         total += aux["rl_aug"]

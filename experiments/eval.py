@@ -18,6 +18,12 @@ without --alpha, A is chosen on val_seen. --out holds the chosen routes, --trave
 viewpoint the search visited in order (the R2R leaderboard's rule for beam search: submit that
 one), whose length is reported as tl_traversal / spl_traversal. On a split without goals (R2R
 test) only the trajectory files are written, checked by the R2R format check first.
+
+  python -m experiments.eval --run RUN_DIR --label-paths N --out aug.json [--seed S]
+
+writes an augmentation file in the R2R annotation format: N shortest paths of 4-6 edges between
+training viewpoints (the run's unlabeled sampler), each with the speaker's greedy instruction;
+`experiments.run --aug aug.json` trains on it.
 """
 
 from __future__ import annotations
@@ -57,6 +63,8 @@ def parse_args(argv):
   p.add_argument("--alpha", type=unit_float, help="speaker weight (pragmatic; default: chosen"
                  " on val_seen)")
   p.add_argument("--episodes", type=int_at_least(1), help="with --run: only the split's first N")
+  p.add_argument("--label-paths", dest="label_paths", type=int_at_least(1), metavar="N",
+                 help="with --run and --out: write N speaker-labelled training paths")
   p.add_argument("--traversal-out", dest="traversal_out",
                  help="with --run: the search's physical traversal, R2R trajectory JSON")
   p.add_argument("--out", help="trajectory file to write (with --agent)")
@@ -227,6 +235,44 @@ def decode_follower(args, cfg, ds, agents, state, world, eps):
   return summary, trajs, walk_trajs
 
 
+def label_paths(args) -> None:
+  """The augmentation file of --label-paths, checked as `run --aug` reads it before it is written."""
+  from cccjax.data import r2r
+  if not args.out:
+    raise UsageError("--label-paths needs --out FILE")
+  cfg, ds, agents, state, _ = restore_run(args.run, [], args.checkpoint, args.data_dir,
+                                          args.features, args.cache_dir)
+  world = sim.make_world(ds.graphs(), ds.features)
+  paths = r2r.sample_paths(ds.arrays, ds.index, ds.split_scans("train"), args.label_paths,
+                           seed=args.seed, min_edges=cfg.path_min_edges,
+                           max_edges=cfg.path_max_edges)
+  # Choice: greedy instructions (deterministic; EnvDrop's file came from its speaker's decoding).
+  run = evaluate.make_speaker_eval(agents.speaker, train.decode_limit(ds.splits["train"].tokens))
+  records = []
+  for idx, real in evaluate.chunks(len(paths), cfg.s.eval_batch):
+    toks = jax.device_get(run(state.params["speaker"], world, paths.take(idx)))
+    for j in range(real):
+      e = int(idx[j])
+      s, n = int(paths.scan[e]), int(paths.path_len[e])
+      nodes = [int(v) for v in paths.path[e, :n]]
+      records.append(dict(
+          scan=ds.index.scans[s], path_id=e, heading=float(paths.heading[e]),
+          path=[ds.index.viewpoints[s][v] for v in nodes],
+          distance=float(sum(ds.arrays["dist"][s, u, v] for u, v in zip(nodes, nodes[1:]))),
+          instructions=[ds.vocab.decode(toks[j])]))
+  os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
+  tmp = f"{args.out}.tmp{os.getpid()}"
+  with open(tmp, "w") as f:
+    json.dump(records, f, indent=1)
+  try:
+    r2r.check_path_edges(r2r.load_episodes(tmp, ds.index, ds.vocab), ds.arrays, tmp)
+  except BaseException:
+    os.remove(tmp)
+    raise
+  os.replace(tmp, args.out)
+  print(f"{cfg.preset} step {int(state.step)}: {len(records)} labelled paths -> {args.out}")
+
+
 def evaluate_run(args) -> dict | None:
   """Rebuilds the agents of a run directory and evaluates them on one split."""
   splits = [args.split] + (["val_seen"] if args.decode == "pragmatic" and args.alpha is None
@@ -265,6 +311,9 @@ def main(argv=None) -> int:
   try:
     if args.run:
       from cccjax import text_metrics
+      if args.label_paths:
+        label_paths(args)
+        return 0
       text_metrics.start_meteor()  # its tables load while the agents are rebuilt and compiled
       summary = evaluate_run(args)
       if summary is not None:

@@ -51,6 +51,8 @@ def parse_args(argv):
   p.add_argument("--cache_dir", default=DEFAULT_CACHE)
   p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
                  help="config overrides, e.g. --set lr=3e-4 w_cycle=0.5")
+  p.add_argument("--aug", metavar="FILE", help="also train the follower on an augmentation file"
+                 " (R2R annotation format, e.g. from experiments.eval --label-paths; base presets)")
   p.add_argument("--no-progress", dest="progress", action="store_false")
   p.add_argument("--no-tensorboard", dest="tensorboard", action="store_false",
                  help="do not write TensorBoard scalars (default: RUN_DIR/tensorboard)")
@@ -418,7 +420,11 @@ def _train_holding(args, cfg, data, mesh, workdir, t_start) -> dict:
       ("test",) if os.path.exists(os.path.join(data["root"], "annotations", "R2R_test.json")) else ())
   ds = dataset_lib.load_dataset(data["root"], splits=splits, features=data["features"],
                                 cache_dir=args.cache_dir)
-  unlabeled = unlabeled_paths(cfg, ds)  # before anything is written: its settings may not fit
+  if cfg.aug_labels:  # checked (viewpoints, edges, scans) before anything is written
+    unlabeled = r2r.load_episodes(data["aug"], ds.index, ds.vocab)
+    r2r.check_path_edges(unlabeled, ds.arrays, data["aug"])
+  else:
+    unlabeled = unlabeled_paths(cfg, ds)  # before anything is written: its settings may not fit
   record = dict(config=cfg.to_json(), data=data, feature_dim=ds.feature_dim,
                 versions=versions(), device=device_info())
   resuming = check_run_dir(workdir, record)
@@ -698,6 +704,15 @@ def main(argv=None) -> int:
       jax.distributed.initialize(**dist)
     cfg = build_config(args)
     data = resolve_data(args, cfg)
+    if args.aug:
+      m = cfg.method
+      if m.cycle_u or m.bt or m.aps:
+        raise UsageError(f"--aug: preset {cfg.preset} draws its own unlabeled paths; --aug"
+                         " trains a base preset (e.g. sf_base) on the file's instructions")
+      if not os.path.isfile(args.aug):
+        raise UsageError(f"--aug {args.aug}: file not found")
+      cfg = dataclasses.replace(cfg, aug_labels=True)
+      data = dict(data, aug=os.path.abspath(args.aug))
     train(args, cfg, data)
   except (UsageError, FileNotFoundError, GraphError, EpisodeError, FeatureStoreError) as err:
     print(f"error: {err}", file=sys.stderr)

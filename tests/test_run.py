@@ -213,6 +213,46 @@ def test_eval_pragmatic_writes_routes_and_traversals_that_score_as_reported(unin
     assert s["sr"] == pytest.approx(m["sr"]) and s["tl"] == pytest.approx(tl, rel=1e-5)
 
 
+@shares_the_run
+def test_augmentation_file_round_trip(uninterrupted, tiny_world_dir, tmp_path, capsys):
+  # One run's speaker labels sampled training paths; the file (R2R annotation format) trains
+  # another run's follower with its own IL term.
+  ref, base, _ = uninterrupted
+  aug = tmp_path / "aug.json"
+  assert eval_cli.main(["--run", str(ref), "--checkpoint", "latest", "--label-paths", "12",
+                        "--out", str(aug), "--cache_dir", str(base / "cache")]) == 0
+  records = json.loads(aug.read_text())
+  assert len(records) == 12 and {"scan", "path_id", "path", "heading", "distance",
+                                 "instructions"} == set(records[0])
+  assert all(5 <= len(r["path"]) <= 7 and len(r["instructions"]) == 1 for r in records)
+  run = tmp_path / "run"
+  common = ["--preset", "sf_base", "--scale", "smoke", "--steps", "2", "--data_dir", tiny_world_dir,
+            "--cache_dir", str(base / "cache"), "--no-progress"]
+  assert run_cli.main([*common, "--workdir", str(run), "--aug", str(aug)]) == 0
+  record = json.loads((run / "config.json").read_text())
+  assert record["config"]["aug_labels"] is True and record["data"]["aug"] == str(aug)
+  rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines()]
+  assert all(r["il_aug"] > 0 for r in rows if r["kind"] == "train")
+  capsys.readouterr()
+  # Bad files: exit 2 naming the file, the record and the field; no run directory is made.
+  bad = [dict(r) for r in records]
+  bad[3]["path"] = [bad[3]["path"][0], bad[3]["path"][2]]  # skips a viewpoint: not an edge
+  gone = [dict(r) for r in records]
+  gone[5]["scan"] = "noSuchScan"
+  for rows_, why in ((bad, "field 'path[1]': not a neighbour"), (gone, "record 5")):
+    f = tmp_path / "bad.json"
+    f.write_text(json.dumps(rows_))
+    assert run_cli.main([*common, "--workdir", str(tmp_path / "r2"), "--aug", str(f)]) == 2
+    err = capsys.readouterr().err
+    assert str(f) in err and why in err, err
+    assert not (tmp_path / "r2").exists()
+  assert run_cli.main([*common[:1], "sf_ccc", *common[2:], "--workdir", str(tmp_path / "r3"),
+                       "--aug", str(aug)]) == 2
+  assert "draws its own unlabeled paths" in capsys.readouterr().err
+  assert eval_cli.main(["--run", str(ref), "--label-paths", "3"]) == 2
+  assert "--label-paths needs --out" in capsys.readouterr().err
+
+
 def test_eval_decoding_options_are_checked(tmp_path, capsys):
   for bad, why in ((["--beam", "0"], "integer >= 1"), (["--alpha", "1.5"], "[0, 1]"),
                    (["--alpha", "nan"], "[0, 1]"), (["--decode", "sample"], "invalid choice")):
