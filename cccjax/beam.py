@@ -1,6 +1,6 @@
 """Batched beam search of a follower and speaker-rescored (pragmatic) route choice.
 
-Speaker-Follower's pragmatic inference (REFERENCE A4, D5): the follower proposes routes by beam
+Speaker-Follower's pragmatic inference (REFERENCE A4, D3): the follower proposes routes by beam
 search; each finished route is rescored as (1 - α) log P_f(route | X) + α log P_s(X | route), both
 normalised (per step, per word), and the best is taken. Shapes are fixed: B episodes x W beams
 run as one (B * W) batch of the simulator, and the search is one `lax.scan` over the horizon whose
