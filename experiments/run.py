@@ -84,13 +84,15 @@ def list_presets() -> str:
 
 def _parse_overrides(items) -> dict:
   from cccjax.config import Config
-  fixed = ("preset", "follower", "method", "scale", "seed", "steps")  # options of their own
+  # Options of their own (aug_labels: --aug FILE, which also names the file).
+  fixed = ("preset", "follower", "method", "scale", "seed", "steps", "aug_labels")
   allowed = sorted(f.name for f in dataclasses.fields(Config) if f.name not in fixed)
   out = {}
   for item in items:
     name, sep, value = item.partition("=")
     if sep and name in fixed:
-      how = "the preset sets it" if name in ("follower", "method") else f"use --{name}"
+      how = ("the preset sets it" if name in ("follower", "method") else
+             "use --aug FILE" if name == "aug_labels" else f"use --{name}")
       raise UsageError(f"--set {item!r}: not a --set field ({how})")
     if not sep or name not in allowed:
       raise UsageError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {allowed}")

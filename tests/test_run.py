@@ -372,6 +372,8 @@ def test_bad_command_lines_exit_2(tmp_path, capsys):
   assert "directory not found" in capsys.readouterr().err
   assert run_cli.main(["--set", "bogus=1"]) == 2
   assert "FIELD one of" in capsys.readouterr().err
+  assert run_cli.main(["--set", "aug_labels=true"]) == 2
+  assert "not a --set field (use --aug FILE)" in capsys.readouterr().err
   assert run_cli.main(["--set", "creator_logit=sigmoid"]) == 2
   assert "--set creator_logit=sigmoid: expected one of ('centred', 'paper')" in capsys.readouterr().err
   assert run_cli.main(["--list"]) == 0
@@ -416,7 +418,7 @@ def _exit_code(main, argv):
 def test_every_bad_value_exits_2_before_anything_is_written(tiny_world_dir, tmp_path, capsys):
   from cccjax.config import Config
   settable = {f.name for f in dataclasses.fields(Config)} - {"preset", "follower", "method",
-                                                            "scale"}
+                                                            "scale", "aug_labels"}
   assert set(BAD_VALUES) == settable, "a Config field without bad values to try"
   cases = []
   for field, values in BAD_VALUES.items():
