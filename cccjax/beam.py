@@ -8,9 +8,10 @@ steps do no work once every episode is done (`layers.skip_step`).
 
 At each step the W live beams' W * A successors are ranked by summed log-probability and the best
 W kept (SF's beam); those that chose STOP leave the beam for a pool of finished routes, the rest
-stay live. An episode's search ends once W routes have finished (or no beam is live). Its
-candidates are the pool's routes and, where the horizon ended the search first, the live ones (as a
-greedy rollout that reaches the horizon ends there). W = 1 is greedy decoding exactly.
+stay live. An episode's search ends once W routes have finished (or no beam is live). Its W
+candidates are the pool's routes and, where the horizon ended the search first, the best live ones
+in the slots left (as a greedy rollout that reaches the horizon ends there). W = 1 is greedy
+decoding exactly.
 """
 
 from __future__ import annotations
@@ -29,12 +30,14 @@ from cccjax.models.layers import skip_step
 
 
 class Candidates(NamedTuple):
-  """An episode's C = 2W candidate routes: W pool slots (finished), then W live slots."""
+  """An episode's C = W candidate routes: finished ones first (best first), then routes the
+  horizon cut (best first), then empty slots."""
   nodes: jax.Array  # (B, C, T+1) int32 viewpoint after each action, constant after the route
   views: jax.Array  # (B, C, T+1) int32 camera view after each action
   valid: jax.Array  # (B, C, T+1) bool entries on the route (the R2R evaluator's rule)
   logp: jax.Array  # (B, C) summed follower log-probability of the route's actions (STOP included)
   steps: jax.Array  # (B, C) int32 actions taken
+  finished: jax.Array  # (B, C) bool the route ended with STOP
   ok: jax.Array  # (B, C) bool the slot holds a candidate
   visited: jax.Array  # (B, T, W) int32 viewpoint of each live beam after each step
   visited_ok: jax.Array  # (B, T, W) bool
@@ -128,19 +131,25 @@ def search(follower, params, world: sim.World, batch: dict, tokens, tok_mask, wi
 
   final, (visited, visited_ok) = jax.lax.scan(step, carry0, jnp.arange(T))
   score, nsteps, hist, vhist, pool, nfin, _ = final[1]
-  # Live beams are candidates only where the horizon, not W finished routes, ended the search.
+  # W candidates: the finished routes (best first), then, where the horizon rather than W
+  # finished routes ended the search, the best live beams in the slots left.
   live_ok = jnp.isfinite(score) & (nfin < W)[:, None]
   cat = lambda a, b: jnp.concatenate([a, b], axis=1)
-  logp = cat(pool[2], jnp.where(live_ok, score, -jnp.inf))
-  steps = cat(pool[3], nsteps)
+  pool_rank = jnp.where(jnp.isfinite(pool[2]), jnp.arange(W, dtype=jnp.float32)[None], jnp.inf)
+  live_rank = jnp.where(live_ok, W - score, jnp.inf)  # >= W: after every finished route
+  pick = jnp.argsort(cat(pool_rank, live_rank), axis=1, stable=True)[:, :W]
+  take = lambda x: _take(x, pick)
+  logp = take(cat(pool[2], jnp.where(live_ok, score, -jnp.inf)))
+  done_ = take(cat(jnp.ones((B, W), bool), jnp.zeros((B, W), bool)))
+  steps = take(cat(pool[3], nsteps))
   ok = jnp.isfinite(logp)
-  nodes, views = cat(pool[0], hist), cat(pool[1], vhist)
+  nodes, views = take(cat(pool[0], hist)), take(cat(pool[1], vhist))
   # Entries after the route's last move: the last viewpoint (a finished route's STOP adds none).
-  moves = jnp.where(jnp.arange(2 * W)[None] < W, steps - 1, steps)
+  moves = jnp.where(done_, steps - 1, steps)
   on = jnp.arange(T + 1)[None, None] <= moves[..., None]
   last = lambda x: jnp.take_along_axis(x, jnp.maximum(moves, 0)[..., None], axis=2)
   return Candidates(nodes=jnp.where(on, nodes, last(nodes)), views=jnp.where(on, views, last(views)),
-                    valid=on & ok[..., None], logp=logp, steps=steps, ok=ok,
+                    valid=on & ok[..., None], logp=logp, steps=steps, finished=done_ & ok, ok=ok,
                     visited=jnp.moveaxis(visited, 0, 1), visited_ok=jnp.moveaxis(visited_ok, 0, 1))
 
 

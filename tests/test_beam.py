@@ -56,7 +56,8 @@ def test_candidates_are_walks_scored_by_the_follower(setup):
   g = jax.device_get(world.graphs)
   K = g.nbr.shape[-1]
   assert c.ok.any(1).all()  # a route for every episode: finished, or at the horizon
-  moves = np.where(np.arange(2 * W)[None] < W, c.steps - 1, c.steps)
+  assert c.nodes.shape[1] == W and (c.ok[:, :-1] >= c.ok[:, 1:]).all()  # filled slots first
+  moves = np.where(c.finished, c.steps - 1, c.steps)
   # Replay every candidate's actions through the follower one step at a time (batch of all
   # candidates): its summed log-probability is the search's score.
   B, C, T1 = c.nodes.shape
@@ -89,7 +90,8 @@ def test_candidates_are_walks_scored_by_the_follower(setup):
   np.testing.assert_allclose(total, [c.logp[e, j] for e, j in rows], rtol=0, atol=2e-3)
   # Candidates differ: a beam never keeps two copies of one route.
   for e in range(B):
-    keys = [tuple(c.nodes[e, j][c.valid[e, j]]) + (j < W,) for j in range(C) if c.ok[e, j]]
+    keys = [tuple(c.nodes[e, j][c.valid[e, j]]) + (c.finished[e, j],) for j in range(C)
+            if c.ok[e, j]]
     assert len(keys) == len(set(keys))
 
 
@@ -104,8 +106,8 @@ def test_speaker_score_is_its_per_word_log_likelihood(setup):
   ok = np.ones((B, 1), bool)
   c = beam.Candidates(nodes=jnp.asarray(nodes[:, None]), views=jnp.zeros((B, 1, T1), jnp.int32),
                       valid=jnp.asarray(valid[:, None]), logp=jnp.zeros((B, 1)),
-                      steps=jnp.zeros((B, 1), jnp.int32), ok=jnp.asarray(ok), visited=None,
-                      visited_ok=None)
+                      steps=jnp.zeros((B, 1), jnp.int32), finished=jnp.asarray(ok),
+                      ok=jnp.asarray(ok), visited=None, visited_ok=None)
   got = beam.speaker_logp(spk, sp, world, b, c, T1)[:, 0]
   route = rollout.route_of_batch(world, b)
   mem, mm = spk.encode(sp, route.pano, route.act, route.mask)
