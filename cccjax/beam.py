@@ -202,12 +202,11 @@ def choose(f_score, s_score, ok, alpha: float) -> np.ndarray:
   return np.argmax(total, axis=1)
 
 
-def traversal(dist, next_hop, nbr, scan, start, visited, visited_ok, end):
+def traversal(dist, next_hop, nbr, start, visited, visited_ok, end):
   """The physical traversal of one episode's search: every viewpoint the beams reached, in the
   order they were reached, joined by shortest paths, then to the chosen route's end `end`
   (what the R2R leaderboard asks of a beam-search entry). -> (node list, length in metres).
   dist, next_hop, nbr: the scan's (N, N), (N, N) and (N, K) tables (numpy)."""
-  del scan
   K = nbr.shape[1]
   path, here, length = [int(start)], int(start), 0.0
 

@@ -182,7 +182,7 @@ def traversals(ds, eps, c, pick):
   for e in range(len(eps)):
     s = int(eps.scan[e])
     end = c.nodes[e, pick[e]][c.valid[e, pick[e]]][-1]
-    path, length = beam.traversal(a["dist"][s], a["next_hop"][s], a["nbr"][s], s, eps.start[e],
+    path, length = beam.traversal(a["dist"][s], a["next_hop"][s], a["nbr"][s], eps.start[e],
                                   c.visited[e], c.visited_ok[e], end)
     nodes.append(path)
     lengths.append(length)
@@ -190,7 +190,8 @@ def traversals(ds, eps, c, pick):
 
 
 def decode_follower(args, cfg, ds, agents, state, world, eps):
-  """(summary or None, trajectories, traversal trajectories or None) of the chosen decoding."""
+  """(summary, or None without goals; the chosen routes; their physical traversals) as R2R
+  trajectories, for the decoding args.decode asks."""
   has_goal = eps.has_goal
   if args.decode == "greedy":
     run = evaluate.make_follower_eval(agents.follower, cfg.s.horizon)
@@ -198,11 +199,12 @@ def decode_follower(args, cfg, ds, agents, state, world, eps):
         run, (state.params["follower"], world), eps, cfg.s.eval_batch)
     h, e = evaluate.view_angles(views)
     trajs = metrics.trajectories_from_rollout(ds.index, eps.scan, nodes, valid, h, e)
-    summary = dict(metrics.summarize(per), decode="greedy") if has_goal else None
-    if summary:
-      summary.update(tl_traversal=summary["tl"], spl_traversal=summary["spl"])
-    extra = dict(compile_s=compile_s, episodes_per_s=rate)
-    return (summary and dict(summary, **extra)), trajs, trajs
+    if not has_goal:
+      return None, trajs, trajs
+    summary = metrics.summarize(per)
+    summary.update(decode="greedy", tl_traversal=summary["tl"], spl_traversal=summary["spl"],
+                   compile_s=compile_s, episodes_per_s=rate)  # a greedy route is its traversal
+    return summary, trajs, trajs
   pragmatic = args.decode == "pragmatic"
   alpha, srs = (args.alpha if pragmatic else 0.0), None
   if pragmatic and alpha is None:
@@ -225,7 +227,8 @@ def decode_follower(args, cfg, ds, agents, state, world, eps):
   summary.update(
       decode=args.decode, beam=args.beam, alpha=alpha, compile_s=compile_s, episodes_per_s=rate,
       tl_traversal=float(walk_len.mean()),
-      spl_traversal=float((chosen["success"] * d / np.maximum(np.maximum(walk_len, d), 1e-9)).mean()),
+      spl_traversal=float((chosen["success"] * d
+                           / np.maximum(np.maximum(walk_len, d), 1e-9)).mean()),
       candidates=float(c.ok.sum(1).mean()),
       oracle_sr=float(np.where(c.ok, per["success"], 0).max(1).mean()))
   if pragmatic:  # the same search's follower-only choice, for comparison

@@ -135,8 +135,8 @@ def test_traversal_is_a_walk_through_every_visit_to_the_end(setup):
     s = int(b["scan"][e])
     j = int(np.argmax(c.ok[e]))  # the first candidate
     end = int(c.nodes[e, j][c.valid[e, j]][-1])
-    path, length = beam.traversal(a["dist"][s], a["next_hop"][s], a["nbr"][s], s,
-                                  b["start"][e], c.visited[e], c.visited_ok[e], end)
+    path, length = beam.traversal(a["dist"][s], a["next_hop"][s], a["nbr"][s], b["start"][e],
+                                  c.visited[e], c.visited_ok[e], end)
     assert path[0] == b["start"][e] and path[-1] == end
     steps = list(zip(path[:-1], path[1:]))
     assert all(v in a["nbr"][s, u][a["nbr_mask"][s, u]] for u, v in steps)
