@@ -43,6 +43,10 @@ class Candidates(NamedTuple):
   visited_ok: jax.Array  # (B, T, W) bool
 
 
+def cat(a, b):
+  return jnp.concatenate([a, b], axis=1)
+
+
 def _take(x, idx):
   """x (B, W, ...) rows picked by idx (B, W') along axis 1."""
   return jnp.take_along_axis(x, idx.reshape(idx.shape + (1,) * (x.ndim - 2)), axis=1)
@@ -54,7 +58,6 @@ def search(follower, params, world: sim.World, batch: dict, tokens, tok_mask, wi
   B, W, T = tokens.shape[0], width, horizon
   low = follower.low_level
   stop = LOW_STOP if low else world.graphs.num_slots
-  flat = lambda x: x.reshape((B * W,) + x.shape[2:])
   wide = lambda x: x.reshape((B, W) + x.shape[1:])
   rep = lambda x: jnp.repeat(x, W, axis=0)  # (B, ...) -> (B * W, ...), beams of an episode together
 
@@ -94,7 +97,6 @@ def search(follower, params, world: sim.World, batch: dict, tokens, tok_mask, wi
 
     # Finished routes join the pool, which keeps the W best by summed log-probability.
     p_nodes, p_views, p_logp, p_steps = pool
-    cat = lambda a, b: jnp.concatenate([a, b], axis=1)
     m_logp = cat(p_logp, jnp.where(ends, vals, -jnp.inf))
     keep = jax.lax.top_k(m_logp, W)[1]
     pool = (_take(cat(p_nodes, _take(hist, parent)), keep),
@@ -134,7 +136,6 @@ def search(follower, params, world: sim.World, batch: dict, tokens, tok_mask, wi
   # W candidates: the finished routes (best first), then, where the horizon rather than W
   # finished routes ended the search, the best live beams in the slots left.
   live_ok = jnp.isfinite(score) & (nfin < W)[:, None]
-  cat = lambda a, b: jnp.concatenate([a, b], axis=1)
   pool_rank = jnp.where(jnp.isfinite(pool[2]), jnp.arange(W, dtype=jnp.float32)[None], jnp.inf)
   live_rank = jnp.where(live_ok, W - score, jnp.inf)  # >= W: after every finished route
   pick = jnp.argsort(cat(pool_rank, live_rank), axis=1, stable=True)[:, :W]
@@ -196,9 +197,9 @@ def make_beam_eval(follower, speaker, width: int, horizon: int, max_route: int |
 def choose(f_score, s_score, ok, alpha: float) -> np.ndarray:
   """(B,) index of the candidate with the best (1 - α) f + α s (first on ties; α = 0: the
   follower's own best route)."""
-  f, s, ok = (np.asarray(x, np.float64) for x in (f_score, s_score, ok))
-  total = np.where(ok.astype(bool), (1.0 - alpha) * np.where(ok.astype(bool), f, 0.0)
-                   + alpha * s, -np.inf)
+  ok = np.asarray(ok, bool)
+  f, s = (np.where(ok, np.asarray(x, np.float64), 0.0) for x in (f_score, s_score))
+  total = np.where(ok, (1.0 - alpha) * f + alpha * s, -np.inf)
   return np.argmax(total, axis=1)
 
 

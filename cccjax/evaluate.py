@@ -49,21 +49,17 @@ def make_follower_eval(follower, horizon: int) -> Callable:
   return run
 
 
-def _collect(run, episodes: Episodes, batch: int, *args):
-  per, nodes, views, valid = [], [], [], []
-  for idx, real in chunks(len(episodes), batch):
-    out = jax.device_get(run(*args, episodes.take(idx)))
-    per.append({k: v[:real] for k, v in out[0].items()})
-    nodes.append(out[1][:real])
-    views.append(out[2][:real])
-    valid.append(out[3][:real])
-  per = {k: np.concatenate([p[k] for p in per]) for k in per[0]}
-  return per, np.concatenate(nodes), np.concatenate(views), np.concatenate(valid)
+def collect(run, episodes: Episodes, batch: int, *args):
+  """`run(*args, batch)` over the whole split in fixed-size batches: its outputs (any pytree of
+  arrays with a leading batch axis) for the real episodes, concatenated, on the host."""
+  outs = [jax.tree.map(lambda x: x[:real], jax.device_get(run(*args, episodes.take(idx))))
+          for idx, real in chunks(len(episodes), batch)]
+  return jax.tree.map(lambda *x: np.concatenate(x), *outs)
 
 
 def evaluate_follower(run, params, world, episodes: Episodes, batch: int, index=None):
   """Summary, per-episode metrics and (if `index` is given) R2R-format trajectories."""
-  per, nodes, views, valid = _collect(run, episodes, batch, params, world)
+  per, nodes, views, valid = collect(run, episodes, batch, params, world)
   trajs = None
   if index is not None:
     h, e = view_angles(views)

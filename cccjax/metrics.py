@@ -11,9 +11,7 @@ All distances d(a, b) are graph shortest-path metres from the `dist` table (Dijk
 
 from __future__ import annotations
 
-import json
 import math
-import os
 from typing import Any, Callable, Mapping, Sequence
 
 import jax
@@ -23,7 +21,7 @@ from jax import lax
 
 from cccjax.constants import SUCCESS_RADIUS
 from cccjax.data.graphs import GraphError, GraphIndex
-from cccjax.data.jsonio import read_json
+from cccjax.data.jsonio import read_json, write_json
 from cccjax.data.r2r import Episodes
 
 # SPL's denominator floor (EnvDrop eval.py): a zero-length start == goal episode scores 0/0.01.
@@ -192,17 +190,7 @@ def write_trajectories(path: str, instr_ids: Sequence[str],
     raise ValueError(f"{path}: {len(instr_ids)} instr_ids but {len(trajectories)} trajectories")
   records = [dict(instr_id=str(i), trajectory=[[str(v), float(h), float(e)] for v, h, e in traj])
              for i, traj in zip(instr_ids, trajectories)]
-  os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-  tmp = f"{path}.tmp{os.getpid()}"
-  with open(tmp, "w") as f:
-    json.dump(records, f)
-  try:
-    if check is not None:
-      check(tmp)
-  except BaseException:
-    os.remove(tmp)
-    raise
-  os.replace(tmp, path)
+  write_json(path, records, check)
 
 
 def _is_number(x: Any) -> bool:

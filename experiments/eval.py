@@ -38,6 +38,7 @@ import numpy as np
 
 from cccjax import baselines, beam, evaluate, metrics, sim, train
 from cccjax.data import dataset as dataset_lib
+from cccjax.data.jsonio import write_json
 from experiments.cli import DEFAULT_CACHE, UsageError, int_at_least, unit_float
 
 METRIC_KEYS = ("ne", "sr", "osr", "spl", "tl", "ndtw", "sdtw", "cls", "n")
@@ -141,18 +142,16 @@ def first(eps, n: int | None):
 
 
 def timed_chunks(run, args, episodes, batch: int):
-  """Host arrays of `run` over the split in fixed batches, concatenated, and (compile s,
-  steady episodes/s): the first batch is run once before the timed pass."""
+  """`evaluate.collect` over the split, and (compile s, steady episodes/s): the first batch is
+  run once before the timed pass."""
   import time
   idx0, _ = next(evaluate.chunks(len(episodes), batch))
   t = time.perf_counter()
   jax.block_until_ready(run(*args, episodes.take(idx0)))
   compile_s = time.perf_counter() - t
-  outs, t = [], time.perf_counter()
-  for idx, real in evaluate.chunks(len(episodes), batch):
-    outs.append(jax.tree.map(lambda x: x[:real], jax.device_get(run(*args, episodes.take(idx)))))
-  rate = len(episodes) / (time.perf_counter() - t)
-  return jax.tree.map(lambda *x: np.concatenate(x), *outs), compile_s, rate
+  t = time.perf_counter()
+  out = evaluate.collect(run, episodes, batch, *args)
+  return out, compile_s, len(episodes) / (time.perf_counter() - t)
 
 
 def search_split(cfg, agents, state, world, eps, width: int, speaker: bool):
@@ -263,16 +262,8 @@ def label_paths(args) -> None:
           path=[ds.index.viewpoints[s][v] for v in nodes],
           distance=float(sum(ds.arrays["dist"][s, u, v] for u, v in zip(nodes, nodes[1:]))),
           instructions=[ds.vocab.decode(toks[j])]))
-  os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
-  tmp = f"{args.out}.tmp{os.getpid()}"
-  with open(tmp, "w") as f:
-    json.dump(records, f, indent=1)
-  try:
-    r2r.check_path_edges(r2r.load_episodes(tmp, ds.index, ds.vocab), ds.arrays, tmp)
-  except BaseException:
-    os.remove(tmp)
-    raise
-  os.replace(tmp, args.out)
+  write_json(args.out, records, indent=1, check=lambda tmp: r2r.check_path_edges(
+      r2r.load_episodes(tmp, ds.index, ds.vocab), ds.arrays, tmp))
   print(f"{cfg.preset} step {int(state.step)}: {len(records)} labelled paths -> {args.out}")
 
 

@@ -286,8 +286,10 @@ class ScalarBoard:
   def __init__(self, logdir: str, purge_step: int | None = None):
     from tensorboardX.event_file_writer import EventsWriter
     from tensorboardX.proto.event_pb2 import Event, SessionLog
+    from tensorboardX.proto.summary_pb2 import Summary
+    from tensorboardX.summary import scalar
     os.makedirs(logdir, exist_ok=True)
-    self._event = Event
+    self._event, self._summary, self._scalar = Event, Summary, scalar
     self._file = EventsWriter(os.path.join(logdir, "events"), f".{os.getpid()}")
     if purge_step is not None:
       self._file.write_event(Event(step=purge_step, wall_time=time.time(),
@@ -295,9 +297,8 @@ class ScalarBoard:
     self._file.flush()
 
   def write(self, step: int, values: dict[str, float]) -> None:
-    from tensorboardX.summary import scalar
-    from tensorboardX.proto.summary_pb2 import Summary
-    summary = Summary(value=[v for tag, x in values.items() for v in scalar(tag, x).value])
+    summary = self._summary(value=[v for tag, x in values.items()
+                                   for v in self._scalar(tag, x).value])
     self._file.write_event(self._event(step=step, wall_time=time.time(), summary=summary))
     self._file.flush()
 

@@ -218,6 +218,12 @@ def _included_viewpoints(connectivity: str) -> dict[str, frozenset[str]]:
   return {g.scan: frozenset(g.viewpoints) for g in graphs}
 
 
+def _unknown(included: dict[str, frozenset[str]], scan: str) -> str:
+  """Why the graphs do not know a row's viewpoint."""
+  return ("scan has no navigation graph" if scan not in included
+          else "not an included viewpoint of the scan")
+
+
 def plan_rows(path: str, dim: int, included: dict[str, frozenset[str]] | None,
               allow_missing: bool, progress: bool = True) -> Plan:
   """Pass 1: checks everything but the features and decides the store rows."""
@@ -234,9 +240,7 @@ def plan_rows(path: str, dim: int, included: dict[str, frozenset[str]] | None,
             f" (first at line {first_line[k]})")
       first_line[k] = header.lineno
       if included is not None and header.viewpoint not in included.get(header.scan, ()):
-        why = ("scan has no navigation graph" if header.scan not in included
-               else "not an included viewpoint of the scan")
-        unknown.append(f"line {header.lineno} {k} ({why})")
+        unknown.append(f"line {header.lineno} {k} ({_unknown(included, header.scan)})")
         continue
       lines.append(header.lineno)
       keys.append(k)
@@ -325,9 +329,7 @@ def plan_hdf5(path: str, dim: int | None, included: dict[str, frozenset[str]] | 
       k = key(scan, viewpoint)
       seen.add(k)
       if included is not None and viewpoint not in included.get(scan, ()):
-        why = ("scan has no navigation graph" if scan not in included
-               else "not an included viewpoint of the scan")
-        unknown.append(f"dataset {name} ({why})")
+        unknown.append(f"dataset {name} ({_unknown(included, scan)})")
         continue
       lines.append(name)
       keys.append(k)
