@@ -326,13 +326,15 @@ def test_converted_store_of_every_real_scan_trains_a_run(tmp_path, capsys, r2r_d
   rc, _, err = convert(capsys, "--tsv", tsv, "--out", store, "--dim", "8", "--connectivity", real)
   assert rc == 0, err
   run = tmp_path / "run"
-  rc = run_cli.main(["--preset", "sf_base", "--scale", "smoke", "--steps", "4", "--data", "r2r",
+  # 3 steps: one evaluation and one checkpoint, at the end (smoke: every 3 steps). Each
+  # evaluation scores R2R's 3,370 validation instructions.
+  rc = run_cli.main(["--preset", "sf_base", "--scale", "smoke", "--steps", "3", "--data", "r2r",
                      "--data_dir", r2r_dir, "--features", store, "--workdir", str(run),
                      "--cache_dir", str(tmp_path / "cache"), "--no-progress"])
   assert rc == 0
   record = json.loads((run / "config.json").read_text())
   assert record["feature_dim"] == 8 and record["data"]["features"] == store
-  assert sorted(int(p.name) for p in (run / "ckpt").iterdir() if p.name.isdigit()) == [3, 4]
+  assert sorted(int(p.name) for p in (run / "ckpt").iterdir() if p.name.isdigit()) == [3]
   results = json.loads((run / "results.json").read_text())
   assert results["splits"]["val_unseen"]["follower"]["n"] == 2349  # R2R val_unseen instructions
   rc = eval_cli.main(["--run", str(run), "--checkpoint", "latest", "--split", "val_seen",
@@ -528,12 +530,10 @@ def test_bad_hdf5_exits_2_naming_file_dataset_and_field(tmp_path, capsys, case, 
   assert not os.path.exists(tmp_path / "s") and leftovers(tmp_path) == ["f.hdf5"]
 
 
-@pytest.mark.slow
-def test_converted_768_dim_hdf5_store_trains_a_run(tmp_path, capsys, tiny_world_dir):
-  # CLIP/ViT-size features of every viewpoint of the synthetic world, in HDF5, converted and
-  # trained on: the models take any feature dim.
-  from experiments import run as run_cli
-  conn = os.path.join(tiny_world_dir, "connectivity")
+def hdf5_store_of_the_world(capsys, tmp_path, world_dir, dim: int = 768) -> str:
+  """CLIP/ViT-size features of every viewpoint of a world, in HDF5, converted: the store path.
+  test_sweep's runs train on it (the models take any feature dim)."""
+  conn = os.path.join(world_dir, "connectivity")
   items = {}
   rng = np.random.default_rng(0)
   for name in sorted(n for n in os.listdir(conn) if n.endswith("_connectivity.json")):
@@ -541,16 +541,9 @@ def test_converted_768_dim_hdf5_store_trains_a_run(tmp_path, capsys, tiny_world_
       for r in json.load(f):
         if r["included"]:
           scan = name[:-len("_connectivity.json")]
-          items[f"{scan}_{r['image_id']}"] = rng.standard_normal((36, 768)).astype(np.float16)
+          items[f"{scan}_{r['image_id']}"] = rng.standard_normal((36, dim)).astype(np.float16)
   h5 = write_hdf5(tmp_path / "clip.hdf5", items)
   store = str(tmp_path / "store")
   rc, _, err = convert(capsys, "--hdf5", h5, "--out", store, "--connectivity", conn)
   assert rc == 0, err
-  run = tmp_path / "run"
-  rc = run_cli.main(["--preset", "sf_base", "--scale", "smoke", "--steps", "2", "--data_dir",
-                     tiny_world_dir, "--features", store, "--workdir", str(run), "--cache_dir",
-                     str(tmp_path / "cache"), "--no-progress"])
-  assert rc == 0
-  assert json.loads((run / "config.json").read_text())["feature_dim"] == 768
-  results = json.loads((run / "results.json").read_text())
-  assert results["splits"]["val_unseen"]["follower"]["n"] > 0
+  return store

@@ -54,17 +54,34 @@ def _flat(prefix, tree):
   return {prefix + jax.tree_util.keystr(p): np.asarray(x) for p, x in leaves}
 
 
-def train_steps(preset, ds, world, unl, mesh, built=None, compiler_options=None) -> dict:
-  """STEPS train steps over `mesh` from the preset's initial state: metrics of every step, and
-  the final parameters, optimizer state and baselines, as flat name -> array. `built`: the
-  preset's (cfg, agents, step) over `mesh`, where the caller has them; `compiler_options`: the
-  step compiled with these instead of its own."""
+def save_state(path, state) -> None:
+  """A state's leaves, its key as key data (the subprocess starts from the parent's state: its
+  initialisers, replicated over 2 devices, would be programs of their own to compile)."""
+  leaves = jax.tree.leaves(state.replace(key=jax.random.key_data(state.key)))
+  np.savez(path, *[np.asarray(x) for x in leaves])
+
+
+def load_state(path, cfg, agents, mesh):
+  like = train.state_template(cfg, agents)
+  treedef = jax.tree.structure(like.replace(key=jax.random.key_data(like.key)))
+  with np.load(path) as f:
+    state = jax.tree.unflatten(treedef, [f[f"arr_{i}"] for i in range(len(f.files))])
+  return parallel.replicate(mesh, state.replace(
+      key=jax.random.wrap_key_data(state.key, impl=cfg.prng_impl)))
+
+
+def train_steps(preset, ds, world, unl, mesh, built=None, compiler_options=None,
+                state=None) -> dict:
+  """STEPS train steps over `mesh` from the preset's initial state (`state`, or init_state's):
+  metrics of every step, and the final parameters, optimizer state and baselines, as flat
+  name -> array. `built`: the preset's (cfg, agents, step) over `mesh`, where the caller has
+  them; `compiler_options`: the step compiled with these instead of its own."""
   if built is None:
     cfg = config.make_config(preset, "smoke")
     agents = train.make_agents(cfg, len(ds.vocab), ds.feature_dim)
     built = cfg, agents, train.make_train_step(cfg, agents, mesh=mesh)
   cfg, agents, step = built
-  state = train.init_state(cfg, agents, mesh=mesh)
+  state = train.init_state(cfg, agents, mesh=mesh) if state is None else state
   world = parallel.replicate(mesh, world)
   out = {}
   for i in range(STEPS):
@@ -80,8 +97,9 @@ def train_steps(preset, ds, world, unl, mesh, built=None, compiler_options=None)
   return out
 
 
-def _sharded_main(world_dir, cache_dir, out_dir):
-  """The subprocess: the train steps on a 2-device mesh, and how batches are split."""
+def _sharded_main(world_dir, cache_dir, state_file, out_dir):
+  """The subprocess: the train steps on a 2-device mesh from the parent's initial state (of
+  PRESETS[0]), and how batches are split."""
   assert jax.device_count() == DEVICES, jax.devices()
   mesh = parallel.make_mesh()
   ds = dataset.load_dataset(world_dir, cache_dir=cache_dir)
@@ -95,10 +113,11 @@ def _sharded_main(world_dir, cache_dir, out_dir):
   cfg = config.make_config(PRESETS[0], "smoke")
   agents = train.make_agents(cfg, len(ds.vocab), ds.feature_dim)
   step = train.make_train_step(cfg, agents, mesh=mesh)
+  state = load_state(state_file, cfg, agents, mesh)
   _, u = _batches(ds, unl, cfg, 0)
   odd = ds.splits["train"].take(np.arange(5))
   for name, call in (("shard_batch", lambda: parallel.shard_batch(mesh, odd)),
-                     ("step", lambda: step(world, train.init_state(cfg, agents, mesh=mesh), odd, u))):
+                     ("step", lambda: step(world, state, odd, u))):
     try:  # before any compilation
       call()
     except ValueError as err:
@@ -106,11 +125,12 @@ def _sharded_main(world_dir, cache_dir, out_dir):
   with open(os.path.join(out_dir, "info.json"), "w") as f:
     json.dump(info, f)
   for preset in PRESETS:
-    built = (cfg, agents, step) if preset == PRESETS[0] else None
+    first = preset == PRESETS[0]
     # Compared within a tolerance, not bitwise: LLVM -O0 compiles it faster (its largest
     # difference from the one-device step was 1/8 of the tolerance, 1/28 at the step's own -O1).
     np.savez(os.path.join(out_dir, f"{preset}.npz"),
-             **train_steps(preset, ds, world, unl, mesh, built, FAST_COMPILE))
+             **train_steps(preset, ds, world, unl, mesh, (cfg, agents, step) if first else None,
+                           FAST_COMPILE, state if first else None))
 
 
 def _run(cmd, env=None, **kw):
@@ -127,16 +147,20 @@ def _wait(proc, timeout=900):
 @pytest.fixture(scope="module")
 def sharded_and_reference(tiny_world, tiny_world_dir, tmp_path_factory, smoke_step):
   """The 2-device subprocess runs while this process computes the one-device reference (with the
-  session's steps: this process has one device)."""
+  session's steps: this process has one device), both from this process's initial state."""
   out_dir = tmp_path_factory.mktemp("sharded")
+  assert jax.device_count() == 1
+  one = parallel.make_mesh()
+  cfg, agents, _ = smoke_step(PRESETS[0])
+  initial = train.init_state(cfg, agents, mesh=one)
+  save_state(out_dir / "initial.npz", initial)
   proc = _run([sys.executable, __file__, "sharded", tiny_world_dir,
-               str(tmp_path_factory.mktemp("cache")), str(out_dir)],
+               str(tmp_path_factory.mktemp("cache")), str(out_dir / "initial.npz"), str(out_dir)],
               env=dict(XLA_FLAGS=f"--xla_force_host_platform_device_count={DEVICES}"))
   try:
     world, unl = _setup(tiny_world)
-    assert jax.device_count() == 1
-    one = parallel.make_mesh()
-    reference = {p: train_steps(p, tiny_world, world, unl, one, smoke_step(p)) for p in PRESETS}
+    reference = {p: train_steps(p, tiny_world, world, unl, one, smoke_step(p),
+                                state=initial if p == PRESETS[0] else None) for p in PRESETS}
     _wait(proc)
   finally:
     proc.kill()

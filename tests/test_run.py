@@ -327,11 +327,11 @@ def test_features_of_another_dimension_are_refused(uninterrupted, tmp_path, caps
 
 def test_angle_only_agents_trace_and_checkpoint_bit_for_bit(tiny_world, tmp_path):
   """With no visual features (--features none, F = 0) sf_ccc's train step traces (shapes only:
-  sf_base's runs at F = 0 train end to end in test_sweep), and its state checkpoints. The
-  creator's visual weights have zero size, which orbax cannot store: they are left out and
-  taken from the template on restore. The state is shaped as init_state makes it and filled
-  with distinct values. A run on the real data end to end, rebuilt from its directory by the
-  eval script: test_convert_features."""
+  sf_base's run at F = 0 trains and checkpoints in the non-finite test below), and its state
+  checkpoints. The creator's visual weights have zero size, which orbax cannot store: they are
+  left out and taken from the template on restore. The state is shaped as init_state makes it
+  and filled with distinct values. A run on the real data end to end, rebuilt from its
+  directory by the eval script: test_convert_features."""
   import jax
   from cccjax import checkpoint, config, sim, train
   from cccjax.data import graphs, r2r
@@ -455,9 +455,11 @@ def test_every_bad_value_exits_2_before_anything_is_written(tiny_world_dir, tmp_
 @pytest.mark.slow
 def test_non_finite_loss_stops_with_the_last_checkpoint_intact(tiny_world_dir, tmp_path):
   # A learning rate of 1e30: the first update leaves huge but finite parameters (checkpointed),
-  # the next forward pass overflows.
+  # the next forward pass overflows. On angles only (--features none): agents whose visual
+  # weights have zero size train and checkpoint in a run (test_sweep's runs read 768-d features).
   out = _run(_cmd(tmp_path / "w", tiny_world_dir, tmp_path / "cache", "--set", "lr=1e30",
-                  "--ckpt_every", "1", preset="sf_base"))  # one phase: one program to compile
+                  "--ckpt_every", "1", "--features", "none",
+                  preset="sf_base"))  # one phase: one program to compile
   assert out.returncode == 3, out.stderr[-2000:]
   assert "non-finite loss at step" in out.stderr and "is intact" in out.stderr
   import jax
@@ -465,7 +467,7 @@ def test_non_finite_loss_stops_with_the_last_checkpoint_intact(tiny_world_dir, t
   from cccjax.data import dataset
   ds = dataset.load_dataset(tiny_world_dir, splits=["train"])
   cfg = config.make_config("sf_base", "smoke", steps=STEPS, lr=1e30)
-  like = train.state_template(cfg, train.make_agents(cfg, len(ds.vocab), ds.feature_dim))
+  like = train.state_template(cfg, train.make_agents(cfg, len(ds.vocab), 0))
   saved = checkpoint.Checkpoints(str(tmp_path / "w" / "ckpt"))
   assert saved.steps(), "no checkpoint was written before the failure"
   good = saved.restore(like)

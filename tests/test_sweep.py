@@ -5,20 +5,26 @@ import json
 
 import pytest
 
+from test_convert_features import hdf5_store_of_the_world
+
 from experiments import sweep
 
 pytestmark = pytest.mark.slow  # train steps compile here: deselect with -m 'not slow'
 
 
 def test_sweep_over_seeds_with_repeat_check(tiny_world_dir, tmp_path, capsys):
-  # Angle features only: the runs also train, checkpoint and evaluate agents whose visual
-  # weights have zero size (a non-finite loss would stop a run with exit code 3).
+  # The runs train, checkpoint and evaluate on CLIP/ViT-size (768-d) features converted from
+  # HDF5 (test_run's non-finite run trains on angles only, --features none).
+  store = hdf5_store_of_the_world(capsys, tmp_path, tiny_world_dir)
   out = tmp_path / "sweep"
   rc = sweep.main(["--preset", "sf_base", "--seeds", "0", "1", "--scale", "smoke", "--steps", "4",
                    "--out", str(out), "--data_dir", tiny_world_dir, "--check-repeat",
-                   "--features", "none", "--cache_dir", str(tmp_path / "cache")])
+                   "--features", store, "--cache_dir", str(tmp_path / "cache")])
   assert rc == 0
-  assert json.loads((out / "sf_base-seed0" / "config.json").read_text())["feature_dim"] == 0
+  record = json.loads((out / "sf_base-seed0" / "config.json").read_text())
+  assert record["feature_dim"] == 768 and record["data"]["features"] == store
+  res = json.loads((out / "sf_base-seed0" / "results.json").read_text())
+  assert res["splits"]["val_unseen"]["follower"]["n"] > 0
   rows = list(csv.DictReader(open(out / "sweep.csv")))
   assert [r["seed"] for r in rows] == ["0", "1"] and {r["preset"] for r in rows} == {"sf_base"}
   table = (out / "sweep.md").read_text()
@@ -38,7 +44,7 @@ def test_sweep_over_seeds_with_repeat_check(tiny_world_dir, tmp_path, capsys):
   before = (out / "sf_base-seed0" / "metrics.jsonl").read_text()
   with pytest.raises(SystemExit) as exit_:
     sweep.main(["--preset", "sf_base", "--seeds", "0", "--scale", "smoke", "--steps", "5",
-                "--out", str(out), "--data_dir", tiny_world_dir, "--features", "none"])
+                "--out", str(out), "--data_dir", tiny_world_dir, "--features", store])
   assert exit_.value.code == 2
   err = capsys.readouterr().err
   assert "sf_base-seed0 holds a run of another protocol" in err and "steps 4 (this sweep: 5)" in err

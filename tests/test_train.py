@@ -399,13 +399,13 @@ def test_follower_and_speaker_learn_a_handful_of_episodes(setup, smoke_step):
 # --- every preset ---------------------------------------------------------------------------------
 
 # By default, steps whose programs together hold every computation of Table 1's twelve: each
-# follower's ccc step (counterfactual scene, cycles) and aps step, whose labeled terms are its base
-# step's follower terms (factual, no scene: IL, and A2C where the follower has it) and whose
-# unlabeled terms are BT's (a frozen speaker's labels, IL on them: `augmentation`) on π_APS's
-# paths, plus sf_base for the speaker's NLL on factual routes, which no aps step trains, and the
-# sf follower's factual IL. The base and bt steps add no computation of their own (bt: the aps
-# step's terms on the unlabeled sampler's paths): they run with --all-presets.
-COVERING = {f"{f}_{m}" for f in ("seq2seq", "sf", "rcm") for m in ("ccc", "aps")} | {"sf_base"}
+# follower's ccc step (counterfactual scene, cycles; its labeled terms are its base step's: IL, and
+# A2C where the follower has it), sf_aps's step (π_APS, its reward, and BT's terms: a frozen
+# speaker's labels and the follower's IL on them, `augmentation`), plus sf_base for the speaker's
+# NLL on factual routes, which no aps step trains. The other aps steps join sf_aps's terms to a
+# follower whose terms a ccc step already holds (the sampler and the augmentation are one function
+# for every follower, `train.make_loss`); they, the base and the bt steps run with --all-presets.
+COVERING = {f"{f}_ccc" for f in ("seq2seq", "sf", "rcm")} | {"sf_aps", "sf_base"}
 # Steps other tests run too, as runs compile them (sf_base's trains 600 steps above).
 SHARED_STEPS = ("sf_ccc", "sf_base")
 
