@@ -326,15 +326,13 @@ def test_converted_store_of_every_real_scan_trains_a_run(tmp_path, capsys, r2r_d
   rc, _, err = convert(capsys, "--tsv", tsv, "--out", store, "--dim", "8", "--connectivity", real)
   assert rc == 0, err
   run = tmp_path / "run"
-  # 3 steps: one evaluation and one checkpoint, at the end (smoke: every 3 steps). Each
-  # evaluation scores R2R's 3,370 validation instructions.
-  rc = run_cli.main(["--preset", "sf_base", "--scale", "smoke", "--steps", "3", "--data", "r2r",
+  rc = run_cli.main(["--preset", "sf_base", "--scale", "smoke", "--steps", "4", "--data", "r2r",
                      "--data_dir", r2r_dir, "--features", store, "--workdir", str(run),
                      "--cache_dir", str(tmp_path / "cache"), "--no-progress"])
   assert rc == 0
   record = json.loads((run / "config.json").read_text())
   assert record["feature_dim"] == 8 and record["data"]["features"] == store
-  assert sorted(int(p.name) for p in (run / "ckpt").iterdir() if p.name.isdigit()) == [3]
+  assert sorted(int(p.name) for p in (run / "ckpt").iterdir() if p.name.isdigit()) == [3, 4]
   results = json.loads((run / "results.json").read_text())
   assert results["splits"]["val_unseen"]["follower"]["n"] == 2349  # R2R val_unseen instructions
   rc = eval_cli.main(["--run", str(run), "--checkpoint", "latest", "--split", "val_seen",
