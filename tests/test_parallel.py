@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from conftest import FAST_COMPILE
 
-from cccjax import config, parallel, sim, train
+from cccjax import checkpoint, config, parallel, sim, train
 from cccjax.data import dataset, r2r
 
 pytestmark = pytest.mark.slow  # train steps compile here: deselect with -m 'not slow'
@@ -54,22 +54,6 @@ def _flat(prefix, tree):
   return {prefix + jax.tree_util.keystr(p): np.asarray(x) for p, x in leaves}
 
 
-def save_state(path, state) -> None:
-  """A state's leaves, its key as key data (the subprocess starts from the parent's state: its
-  initialisers, replicated over 2 devices, would be programs of their own to compile)."""
-  leaves = jax.tree.leaves(state.replace(key=jax.random.key_data(state.key)))
-  np.savez(path, *[np.asarray(x) for x in leaves])
-
-
-def load_state(path, cfg, agents, mesh):
-  like = train.state_template(cfg, agents)
-  treedef = jax.tree.structure(like.replace(key=jax.random.key_data(like.key)))
-  with np.load(path) as f:
-    state = jax.tree.unflatten(treedef, [f[f"arr_{i}"] for i in range(len(f.files))])
-  return parallel.replicate(mesh, state.replace(
-      key=jax.random.wrap_key_data(state.key, impl=cfg.prng_impl)))
-
-
 def train_steps(preset, ds, world, unl, mesh, built=None, compiler_options=None,
                 state=None) -> dict:
   """STEPS train steps over `mesh` from the preset's initial state (`state`, or init_state's):
@@ -97,9 +81,10 @@ def train_steps(preset, ds, world, unl, mesh, built=None, compiler_options=None,
   return out
 
 
-def _sharded_main(world_dir, cache_dir, state_file, out_dir):
-  """The subprocess: the train steps on a 2-device mesh from the parent's initial state (of
-  PRESETS[0]), and how batches are split."""
+def _sharded_main(world_dir, cache_dir, state_dir, out_dir):
+  """The subprocess: the train steps on a 2-device mesh from the parent's initial state of
+  PRESETS[0] (a checkpoint, restored replicated: initialisers replicated over 2 devices would be
+  programs of their own to compile), and how batches are split."""
   assert jax.device_count() == DEVICES, jax.devices()
   mesh = parallel.make_mesh()
   ds = dataset.load_dataset(world_dir, cache_dir=cache_dir)
@@ -113,7 +98,8 @@ def _sharded_main(world_dir, cache_dir, state_file, out_dir):
   cfg = config.make_config(PRESETS[0], "smoke")
   agents = train.make_agents(cfg, len(ds.vocab), ds.feature_dim)
   step = train.make_train_step(cfg, agents, mesh=mesh)
-  state = load_state(state_file, cfg, agents, mesh)
+  state = checkpoint.Checkpoints(state_dir).restore(train.state_template(cfg, agents))
+  assert state is not None, f"no initial state in {state_dir}"
   _, u = _batches(ds, unl, cfg, 0)
   odd = ds.splits["train"].take(np.arange(5))
   for name, call in (("shard_batch", lambda: parallel.shard_batch(mesh, odd)),
@@ -153,9 +139,11 @@ def sharded_and_reference(tiny_world, tiny_world_dir, tmp_path_factory, smoke_st
   one = parallel.make_mesh()
   cfg, agents, _ = smoke_step(PRESETS[0])
   initial = train.init_state(cfg, agents, mesh=one)
-  save_state(out_dir / "initial.npz", initial)
+  store = checkpoint.Checkpoints(str(out_dir / "initial"))
+  store.save(initial)
+  store.close()
   proc = _run([sys.executable, __file__, "sharded", tiny_world_dir,
-               str(tmp_path_factory.mktemp("cache")), str(out_dir / "initial.npz"), str(out_dir)],
+               str(tmp_path_factory.mktemp("cache")), str(out_dir / "initial"), str(out_dir)],
               env=dict(XLA_FLAGS=f"--xla_force_host_platform_device_count={DEVICES}"))
   try:
     world, unl = _setup(tiny_world)
