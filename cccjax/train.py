@@ -105,7 +105,10 @@ def state_template(cfg: Config, agents: Agents) -> TrainState:
 
 
 def _init_agent(agent, key: jax.Array, sharding) -> Any:
-  return jax.jit(_agent_init, static_argnums=0, out_shardings=sharding)(agent, key)
+  # At the train step's LLVM level: the same values bit for bit as XLA's default level (every
+  # agent of the smoke, cpu and paper presets checked), with 10-45% less compile on XLA:CPU.
+  return jax.jit(_agent_init, static_argnums=0, out_shardings=sharding,
+                 compiler_options=xla.compiler_options())(agent, key)
 
 
 def _agent_init(agent, key: jax.Array) -> Any:

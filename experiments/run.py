@@ -443,12 +443,12 @@ def _train_holding(args, cfg, data, mesh, workdir, t_start) -> dict:
   world = sim.make_world(ds.graphs(), ds.features)  # this process's copy: evaluation
   world_mesh = parallel.replicate(mesh, world)  # training
   agents = train_lib.make_agents(cfg, len(ds.vocab), ds.feature_dim)
-  state = train_lib.init_state(cfg, agents, mesh=mesh)
   latest = checkpoint.Checkpoints(os.path.join(workdir, "ckpt"), max_to_keep=2)
   best = checkpoint.Checkpoints(os.path.join(workdir, "ckpt_best"), max_to_keep=1)
-  restored = latest.restore(state) if resuming else None
-  if restored is not None:
-    state = restored
+  # A resume restores into a template: the initialisers are neither compiled nor run (they
+  # took 26.5 s of the start against 2.7 s for sf_ccc's smoke agents on the slowest machine).
+  restored = latest.restore(train_lib.state_template(cfg, agents)) if resuming else None
+  state = train_lib.init_state(cfg, agents, mesh=mesh) if restored is None else restored
   start = int(state.step)
   log = MetricsLog(os.path.join(workdir, "metrics.jsonl"), keep_until=start, writer=primary,
                    tensorboard_dir=os.path.join(workdir, "tensorboard") if args.tensorboard

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from conftest import FAST_COMPILE
 
-from cccjax import config, losses, parallel, rollout, sim, train
+from cccjax import config, losses, parallel, rollout, sim, train, xla
 from cccjax.constants import ANGLE_DIM, EOS, PAD
 from cccjax.data import r2r
 
@@ -83,7 +83,9 @@ def test_rollout_early_exit_changes_nothing(setup, follower):
                         "sample", 80, early_exit=early_exit)
     return losses.a2c_loss(ro)[0] + jnp.sum(ro.logp), ro
 
-  grad = jax.jit(jax.grad(run, has_aux=True), static_argnums=1)
+  # At the train step's compiler options: the claim is about the program users run.
+  grad = jax.jit(jax.grad(run, has_aux=True), static_argnums=1,
+                 compiler_options=xla.compiler_options())
   (g_skip, ro_skip), (g_full, ro_full) = grad(params, True), grad(params, False)
   assert not np.asarray(ro_full.mask[-10:]).any()  # the last 10 steps were skipped
   _bitwise(ro_skip, ro_full)
@@ -109,7 +111,8 @@ def test_decode_early_exit_changes_nothing(setup):
                      early_exit=early_exit)
     return jnp.sum(dec.logp), dec
 
-  grad = jax.jit(jax.grad(run, has_aux=True), static_argnums=1)
+  grad = jax.jit(jax.grad(run, has_aux=True), static_argnums=1,
+                 compiler_options=xla.compiler_options())
   (g_skip, d_skip), (g_full, d_full) = grad(params, True), grad(params, False)
   assert not np.asarray(d_full.mask[:, -10:]).any()  # every row ended 10 steps before the limit
   _bitwise(d_skip, d_full)
@@ -133,7 +136,8 @@ def test_a_sampled_instruction_can_be_as_long_as_the_longest_training_one(setup)
   act = jax.random.normal(jax.random.key(2), (2, 4, D))
   mask = jnp.ones((2, 4), bool)
   dec = jax.jit(lambda p: spk.sample(p, *spk.encode(p, pano, act, mask, jax.random.key(3), True),
-                                     jax.random.key(4), limit, train=True))(params)
+                                     jax.random.key(4), limit, train=True),
+                compiler_options=FAST_COMPILE)(params)
   np.testing.assert_array_equal(np.asarray(dec.tok_mask.sum(1)), [limit, limit])
 
 
@@ -144,7 +148,8 @@ def test_teacher_rollout_follows_the_path(setup):
   params = agents.follower.init(jax.random.key(0))
   b = ds.splits["train"].take(np.arange(6))
   ro = jax.jit(lambda: rollout.follow(agents.follower, params, world, b, b["tokens"],
-                                      b["tokens"] != PAD, jax.random.key(0), "teacher", 7))()
+                                      b["tokens"] != PAD, jax.random.key(0), "teacher", 7),
+               compiler_options=FAST_COMPILE)()
   nodes = np.asarray(ro.nodes.T)
   for i in range(6):
     L = b["path_len"][i]
