@@ -10,10 +10,29 @@ import pytest
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 R2R_DIR = os.path.join(os.path.dirname(REPO), "shared", "data", "r2r")
-# Compiler options for a program compiled for one test that checks logic, not speed, and is
-# compared with no other program bit for bit: LLVM at -O0 takes about 30% less compile CPU on a
-# train step (which then runs ~4x slower, unfelt over one or two steps). `from conftest import`.
-FAST_COMPILE = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+# The suite checks logic, not speed: every program it builds, here and in the runs it starts
+# (they inherit the environment), is compiled with LLVM at -O0, which takes about 30% less
+# compile CPU on a train step (which then runs ~4x slower, unfelt over a few steps). Programs
+# are compared bit for bit only with programs built the same way. A test whose claim is about
+# the program users run compiles it with `users_compile()`. A level set in XLA_FLAGS is kept.
+TEST_XLA_FLAGS = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+  os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {TEST_XLA_FLAGS}".strip()
+
+
+def users_compile() -> dict | None:
+  """The compiler options of cccjax's programs where XLA_FLAGS sets no level (`xla`)."""
+  import jax
+  from cccjax import xla
+  if jax.default_backend() != "cpu":
+    return None
+  return {"xla_backend_optimization_level": xla.CPU_LLVM_LEVEL,
+          "xla_llvm_disable_expensive_passes": False}
+
+
+def xla_env(*flags: str) -> dict:
+  """os.environ with `flags` added to XLA_FLAGS (the suite's own stay): for a subprocess."""
+  return {**os.environ, "XLA_FLAGS": " ".join([os.environ.get("XLA_FLAGS", ""), *flags]).strip()}
 
 
 def _need_r2r():

@@ -4,7 +4,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import FAST_COMPILE
 
 from cccjax import config, evaluate, losses, rollout, sim, train
 from cccjax.data import r2r
@@ -27,8 +26,7 @@ def _teacher_walk(arrays, scan, start, goal):
 def _draw(world, unl, n: int, seed: int = 1, **kw):
   smp = _sampler(world.feature_dim)
   b = unl.take(np.arange(n))
-  run = jax.jit(lambda p, w, b, k: rollout.sample_paths(smp, p, w, b, k, False, **kw),
-                compiler_options=FAST_COMPILE)
+  run = jax.jit(lambda p, w, b, k: rollout.sample_paths(smp, p, w, b, k, False, **kw))
   return b, jax.device_get(run(smp.init(jax.random.key(0)), world, b, jax.random.key(seed)))
 
 
@@ -117,8 +115,7 @@ def test_aps_gradient_routing(aps_setup):
     return {a: jnp.max(jnp.stack([jnp.abs(x).max() for x in jax.tree.leaves(g[a])]))
             for a in train.agents_of(cfg)}
 
-  g = jax.device_get(jax.jit(lambda: {n: peaks(n) for n in ("aps", "il_aug", "loss")},
-                             compiler_options=FAST_COMPILE)())
+  g = jax.device_get(jax.jit(lambda: {n: peaks(n) for n in ("aps", "il_aug", "loss")})())
   trained = {n: {a for a, v in p.items() if v > 0} for n, p in g.items()}
   assert trained["aps"] == {"sampler"}
   assert trained["il_aug"] == {"follower"}

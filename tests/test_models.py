@@ -7,7 +7,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import FAST_COMPILE  # tiny graphs: XLA:CPU's optimisation time is wasted on them
 
 from cccjax.constants import ANGLE_DIM, EOS, NUM_LOW_ACTIONS, NUM_VIEWS, PAD, UNK
 from cccjax.models import (LowObs, PanoObs, make_creator, make_discriminator, make_follower,
@@ -89,14 +88,10 @@ def params_of(obj):
   return random_tree(jax.eval_shape(obj.init, jax.random.key(0)))
 
 
-def fast_jit(fn, **kw):
-  return jax.jit(fn, compiler_options=FAST_COMPILE, **kw)
-
-
 @functools.lru_cache(maxsize=None)
 def jitted(obj, name, static=("train",)):
   """One jitted wrapper per (facade, method): repeated shapes compile once per file."""
-  return fast_jit(getattr(obj, name), static_argnames=static)
+  return jax.jit(getattr(obj, name), static_argnames=static)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -115,7 +110,7 @@ class _Lstm(nn.Module):
 
 
 def apply_jit(module, method):
-  return fast_jit(functools.partial(module.apply, method=method))
+  return jax.jit(functools.partial(module.apply, method=method))
 
 
 def test_lstm_step_hand_checked():
@@ -159,7 +154,7 @@ def test_seq_encoder_padding_does_not_leak():
   enc = SeqEncoder(hidden=4, bidirectional=True)
   x = rand(0, (1, 3, 5))
   params = random_tree(jax.eval_shape(enc.init, jax.random.key(0), x, jnp.ones((1, 3), bool)))
-  run = fast_jit(enc.apply)
+  run = jax.jit(enc.apply)
   ref = run(params, x, jnp.ones((1, 3), bool))  # no padding at all
   for length, seed in [(4, 1), (7, 2)]:
     garbage = 100.0 * rand(seed, (1, length - 3, 5))  # padding must not matter, whatever it holds
@@ -181,7 +176,7 @@ def test_bidirectional_encoder_rows_of_any_length_equal_each_row_alone():
   x = rand(3, (3, 7, 5))
   mask = jnp.arange(7)[None] < jnp.array(lengths)[:, None]
   params = random_tree(jax.eval_shape(enc.init, jax.random.key(0), x, mask))
-  run = fast_jit(enc.apply)
+  run = jax.jit(enc.apply)
   both = run(params, x, mask)
   assert np.all(np.asarray(both.outputs[:, 5:]) == 0.0)  # past the longest row: skipped, zeros
   for row, n in enumerate(lengths):
@@ -225,7 +220,7 @@ def test_dropout_masks():
 def test_argmax_is_jnp_argmax_ties_and_masks_included():
   x = jax.random.randint(jax.random.key(0), (64, 37), 0, 5).astype(jnp.float32)  # many ties
   x = jnp.where(jax.random.bernoulli(jax.random.key(1), 0.3, x.shape), -jnp.inf, x)
-  np.testing.assert_array_equal(fast_jit(argmax)(x), jnp.argmax(x, axis=-1))
+  np.testing.assert_array_equal(jax.jit(argmax)(x), jnp.argmax(x, axis=-1))
   np.testing.assert_array_equal(argmax(jnp.zeros((2, 3, 4))), jnp.zeros((2, 3), jnp.int32))
 
 
@@ -264,7 +259,7 @@ def test_soft_dot_attention_hand_checked():
                        "w_out": {"kernel": jnp.concatenate([jnp.eye(2), jnp.zeros((2, 2))])}}}
   assert (jax.tree.map(jnp.shape, params) ==
           jax.tree.map(jnp.shape, jax.eval_shape(att.init, jax.random.key(0), q, ctx, mask)))
-  out = fast_jit(att.apply)(params, q, ctx, mask)
+  out = jax.jit(att.apply)(params, q, ctx, mask)
   close(out.scores, [[1.0, 0.0, 2.0], [0.0, 2.0, 0.0]])  # raw, unmasked
   e = np.exp([1.0, 0.0])
   close(out.weights[0], [e[0] / e.sum(), e[1] / e.sum(), 0.0])
@@ -273,7 +268,7 @@ def test_soft_dot_attention_hand_checked():
   # A fully masked row is finite: zero weights, zero context, finite gradients.
   close(out.weights[1], np.zeros(3))
   close(out.context[1], np.zeros(2))
-  grad = fast_jit(jax.grad(lambda c: att.apply(params, q, c, mask).context.sum()))(ctx)
+  grad = jax.jit(jax.grad(lambda c: att.apply(params, q, c, mask).context.sum()))(ctx)
   assert np.all(np.isfinite(np.asarray(grad)))
 
 
@@ -316,7 +311,7 @@ def test_stored_angle_blocks_compute_what_envdrops_tiled_ones_do():
                                      (want.scores, want.h_tilde, want.context))
     return out
 
-  for name, (p, p_tiled, got, want) in fast_jit(pairs)(jax.random.key(0)).items():
+  for name, (p, p_tiled, got, want) in jax.jit(pairs)(jax.random.key(0)).items():
     jax.tree.map(np.testing.assert_array_equal, p, p_tiled)  # names, shapes, initial values
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
       close(a, b)
@@ -534,15 +529,15 @@ def test_score_is_the_sampling_policys_log_probability():
     dec = s.sample(p, mem, mm, key(seed), LMAX, train=True)
     return dec, s.score(p, mem, mm, dec, key(score_seed), True)
 
-  dec, score = fast_jit(run, static_argnums=(1, 2))(params, 7, 7)
+  dec, score = jax.jit(run, static_argnums=(1, 2))(params, 7, 7)
   assert np.asarray(dec.mask).sum() > B  # several words per row
   close(score, dec.logp)
-  grad = lambda f: fast_jit(jax.grad(f))(params)
+  grad = lambda f: jax.jit(jax.grad(f))(params)
   g_loop = grad(lambda p: jnp.sum(run(p, 7, 7)[0].logp))
   g_score = grad(lambda p: jnp.sum(run(p, 7, 7)[1]))
   for a, b in zip(jax.tree.leaves(g_loop), jax.tree.leaves(g_score)):
     close(b, a, tol=1e-4 * max(1.0, float(np.abs(np.asarray(a)).max())))
-  _, other = fast_jit(run, static_argnums=(1, 2))(params, 7, 8)
+  _, other = jax.jit(run, static_argnums=(1, 2))(params, 7, 8)
   assert not np.allclose(np.asarray(other), np.asarray(dec.logp), atol=1e-3)
 
   # Decoded as rows 2.. of a teacher-forced batch that scores two ground-truth instructions first
@@ -556,7 +551,7 @@ def test_score_is_the_sampling_policys_log_probability():
                             jnp.concatenate([tm[:2], dec.tok_mask]), key(7), True,
                             decoding_policy=jnp.arange(2 + B) >= 2)
     return dec, jnp.where(dec.mask, lp[2:], 0.0)
-  dec2, score2 = fast_jit(merged)(params)
+  dec2, score2 = jax.jit(merged)(params)
   assert not np.array_equal(np.asarray(dec2.tokens), np.asarray(dec.tokens))  # other dropout
   close(score2, dec2.logp)
 
@@ -641,7 +636,7 @@ def test_creator_shapes_and_lambda(feat_dim):
 def test_real_init():
   # The real initialisers: a parameter tree like the one the tests use, and λ starting unsaturated.
   c = make_creator(CFG, 5)
-  params = fast_jit(c.init)(jax.random.key(0))
+  params = jax.jit(c.init)(jax.random.key(0))
   assert jax.tree.map(jnp.shape, params) == jax.tree.map(jnp.shape, params_of(c))
   pano, act, rm = route(5)
   pano = jnp.abs(pano)  # ResNet-like: non-negative
@@ -662,7 +657,7 @@ def test_lambda_logit_w3_ignores_a_push_on_every_view(logit):
   pano = jnp.abs(pano)  # ResNet-like: non-negative, so every view shares a mean direction
   toks, tm = tokens_padded(8)
   mean_lam = lambda p: jnp.mean(c.create(p, pano, act, rm, pano, toks, tm)[1])
-  g = fast_jit(jax.grad(mean_lam))(params)["params"]
+  g = jax.jit(jax.grad(mean_lam))(params)["params"]
   g_w3 = float(jnp.abs(g["w3"]["kernel"]).max())
   if logit == "centred":
     assert g_w3 < 1e-6 and abs(float(g["lam_bias"])) > 0.1  # d mean σ(b) / db ≈ 0.25
@@ -732,7 +727,7 @@ def test_rebuild_action_zero_at_stop():
   pano, act, rm = route(f)
   cf = rand(5, pano.shape)
   act_view = jnp.array([[4, 30, -1], [12, -1, 35], [-1, 0, 0]], jnp.int32)
-  out = np.asarray(fast_jit(rebuild_action, static_argnums=3)(cf, act, act_view, f))
+  out = np.asarray(jax.jit(rebuild_action, static_argnums=3)(cf, act, act_view, f))
   cf, act = np.asarray(cf), np.asarray(act)
   close(out[0, 0, :f], cf[0, 0, 4, :f])
   close(out[0, 1, :f], cf[0, 1, 30, :f])
@@ -754,7 +749,7 @@ def test_discriminator_reads_only_action_geometry(feat_dim):
     prob = d(params, p, a, rm, toks, tm)
     return prob.sum(), prob
 
-  (g_act, g_pano), prob = fast_jit(jax.grad(prob_sum, argnums=(0, 1), has_aux=True))(act, pano)
+  (g_act, g_pano), prob = jax.jit(jax.grad(prob_sum, argnums=(0, 1), has_aux=True))(act, pano)
   prob, g_act, g_pano = np.asarray(prob), np.asarray(g_act), np.asarray(g_pano)
   assert prob.shape == (B,) and np.all((prob > 0) & (prob < 1))
   assert np.all(g_act[..., :feat_dim] == 0.0)

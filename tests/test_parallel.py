@@ -15,7 +15,7 @@ import sys
 import jax
 import numpy as np
 import pytest
-from conftest import FAST_COMPILE
+from conftest import xla_env
 
 from cccjax import checkpoint, config, parallel, sim, train
 from cccjax.data import dataset, r2r
@@ -54,12 +54,11 @@ def _flat(prefix, tree):
   return {prefix + jax.tree_util.keystr(p): np.asarray(x) for p, x in leaves}
 
 
-def train_steps(preset, ds, world, unl, mesh, built=None, compiler_options=None,
-                state=None) -> dict:
+def train_steps(preset, ds, world, unl, mesh, built=None, state=None) -> dict:
   """STEPS train steps over `mesh` from the preset's initial state (`state`, or init_state's):
   metrics of every step, and the final parameters, optimizer state and baselines, as flat
   name -> array. `built`: the preset's (cfg, agents, step) over `mesh`, where the caller has
-  them; `compiler_options`: the step compiled with these instead of its own."""
+  them."""
   if built is None:
     cfg = config.make_config(preset, "smoke")
     agents = train.make_agents(cfg, len(ds.vocab), ds.feature_dim)
@@ -70,8 +69,6 @@ def train_steps(preset, ds, world, unl, mesh, built=None, compiler_options=None,
   out = {}
   for i in range(STEPS):
     lab, u = (parallel.shard_batch(mesh, b) for b in _batches(ds, unl, cfg, i))
-    if i == 0 and compiler_options is not None:
-      step = step.lower(world, state, lab, u).compile(compiler_options)
     state, m = step(world, state, lab, u)
     out.update(_flat(f"metrics{i}", m))
   out.update(_flat("params", state.params))
@@ -112,15 +109,13 @@ def _sharded_main(world_dir, cache_dir, state_dir, out_dir):
     json.dump(info, f)
   for preset in PRESETS:
     first = preset == PRESETS[0]
-    # Compared within a tolerance, not bitwise: LLVM -O0 compiles it faster (its largest
-    # difference from the one-device step was 1/8 of the tolerance, 1/28 at the step's own -O1).
     np.savez(os.path.join(out_dir, f"{preset}.npz"),
              **train_steps(preset, ds, world, unl, mesh, (cfg, agents, step) if first else None,
-                           FAST_COMPILE, state if first else None))
+                           state if first else None))
 
 
 def _run(cmd, env=None, **kw):
-  return subprocess.Popen(cmd, cwd=REPO, env={**os.environ, **(env or {})}, text=True,
+  return subprocess.Popen(cmd, cwd=REPO, env=env or dict(os.environ), text=True,
                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, **kw)
 
 
@@ -144,7 +139,7 @@ def sharded_and_reference(tiny_world, tiny_world_dir, tmp_path_factory, smoke_st
   store.close()
   proc = _run([sys.executable, __file__, "sharded", tiny_world_dir,
                str(tmp_path_factory.mktemp("cache")), str(out_dir / "initial"), str(out_dir)],
-              env=dict(XLA_FLAGS=f"--xla_force_host_platform_device_count={DEVICES}"))
+              env=xla_env(f"--xla_force_host_platform_device_count={DEVICES}"))
   try:
     world, unl = _setup(tiny_world)
     reference = {p: train_steps(p, tiny_world, world, unl, one, smoke_step(p),
@@ -172,9 +167,9 @@ def test_batches_split_in_order_over_the_devices(sharded_and_reference):
 def test_sharded_step_equals_one_device_step(sharded_and_reference, preset):
   """Same state, batches and keys: the random draws do not depend on the partitioning (the RBG
   bits of a batch-sharded draw are those of the unsharded one), so the two differ only in the
-  order of float32 sums (the gradient all-reduce adds partial sums) and in the rounding of the
-  2-device step's -O0 code: about 1e-6 relative, and up to about 1e-4 for small gradient
-  elements, which are sums of many cancelling terms.
+  order of float32 sums (the gradient all-reduce adds partial sums) and in how XLA fuses the
+  two programs: about 1e-6 relative, and up to about 1e-4 for small gradient elements, which
+  are sums of many cancelling terms.
 
   Raw parameters are not compared: the exact gradient of a bias ahead of a softmax is zero,
   and Adam/RMSprop turn its rounding noise (~1e-9) into steps of about the learning rate that
@@ -227,7 +222,7 @@ def _processes_main(port, process_id, out_dir):
 
 def test_two_processes_share_one_mesh(tmp_path):
   port = _free_port()
-  env = dict(XLA_FLAGS="--xla_force_host_platform_device_count=2")
+  env = xla_env("--xla_force_host_platform_device_count=2")
   procs = [_run([sys.executable, __file__, "processes", str(port), str(i), str(tmp_path)], env)
            for i in range(2)]
   try:
@@ -267,7 +262,7 @@ def test_run_refuses_a_batch_that_does_not_divide(tiny_world_dir, tmp_path):
       [sys.executable, "-m", "experiments.run", "--preset", "sf_base", "--scale", "smoke",
        "--set", "batch=6", "--workdir", str(tmp_path / "w"), "--data_dir", tiny_world_dir,
        "--cache_dir", str(tmp_path / "cache")], cwd=REPO, capture_output=True, text=True,
-      env={**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=4"})  # no step runs
+      env=xla_env("--xla_force_host_platform_device_count=4"))  # no step runs
   assert out.returncode == 2, out.stderr[-2000:]
   assert "batch size 6 does not divide over the 4 devices" in out.stderr
   assert not (tmp_path / "w").exists()

@@ -6,9 +6,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import FAST_COMPILE
+from conftest import users_compile
 
-from cccjax import config, losses, parallel, rollout, sim, train, xla
+from cccjax import config, losses, parallel, rollout, sim, train
 from cccjax.constants import ANGLE_DIM, EOS, PAD
 from cccjax.data import r2r
 
@@ -57,8 +57,7 @@ def test_scan_rollout_equals_python_loop(setup, follower, mode):
   run = lambda loop: rollout.follow(fol, params, world, b, X, X != PAD,
                                     jax.random.key(3), mode, 6, python_loop=loop)
   # The loop traced too (unrolled): one compile, not one per eagerly dispatched op.
-  fast = lambda f: jax.jit(f, compiler_options=FAST_COMPILE)()  # compared to 1e-5, not bitwise
-  scanned, looped = fast(lambda: run(False)), fast(lambda: run(True))
+  scanned, looped = jax.jit(lambda: run(False))(), jax.jit(lambda: run(True))()
   for x, y in zip(jax.tree.leaves(scanned), jax.tree.leaves(looped)):
     np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-5)
   assert scanned.logp.shape == (6, 4) and scanned.nodes.shape == (7, 4)
@@ -83,9 +82,9 @@ def test_rollout_early_exit_changes_nothing(setup, follower):
                         "sample", 80, early_exit=early_exit)
     return losses.a2c_loss(ro)[0] + jnp.sum(ro.logp), ro
 
-  # At the train step's compiler options: the claim is about the program users run.
+  # Compiled as users' programs are: the claim is about the program users run.
   grad = jax.jit(jax.grad(run, has_aux=True), static_argnums=1,
-                 compiler_options=xla.compiler_options())
+                 compiler_options=users_compile())
   (g_skip, ro_skip), (g_full, ro_full) = grad(params, True), grad(params, False)
   assert not np.asarray(ro_full.mask[-10:]).any()  # the last 10 steps were skipped
   _bitwise(ro_skip, ro_full)
@@ -112,7 +111,7 @@ def test_decode_early_exit_changes_nothing(setup):
     return jnp.sum(dec.logp), dec
 
   grad = jax.jit(jax.grad(run, has_aux=True), static_argnums=1,
-                 compiler_options=xla.compiler_options())
+                 compiler_options=users_compile())
   (g_skip, d_skip), (g_full, d_full) = grad(params, True), grad(params, False)
   assert not np.asarray(d_full.mask[:, -10:]).any()  # every row ended 10 steps before the limit
   _bitwise(d_skip, d_full)
@@ -136,8 +135,7 @@ def test_a_sampled_instruction_can_be_as_long_as_the_longest_training_one(setup)
   act = jax.random.normal(jax.random.key(2), (2, 4, D))
   mask = jnp.ones((2, 4), bool)
   dec = jax.jit(lambda p: spk.sample(p, *spk.encode(p, pano, act, mask, jax.random.key(3), True),
-                                     jax.random.key(4), limit, train=True),
-                compiler_options=FAST_COMPILE)(params)
+                                     jax.random.key(4), limit, train=True))(params)
   np.testing.assert_array_equal(np.asarray(dec.tok_mask.sum(1)), [limit, limit])
 
 
@@ -148,8 +146,7 @@ def test_teacher_rollout_follows_the_path(setup):
   params = agents.follower.init(jax.random.key(0))
   b = ds.splits["train"].take(np.arange(6))
   ro = jax.jit(lambda: rollout.follow(agents.follower, params, world, b, b["tokens"],
-                                      b["tokens"] != PAD, jax.random.key(0), "teacher", 7),
-               compiler_options=FAST_COMPILE)()
+                                      b["tokens"] != PAD, jax.random.key(0), "teacher", 7))()
   nodes = np.asarray(ro.nodes.T)
   for i in range(6):
     L = b["path_len"][i]
@@ -171,7 +168,7 @@ def test_follower_cycle_gradients_are_on_the_scale_of_il(setup):
     x = losses.batched_cycle_term(spk_logp, spk_mask, ro.logp.T, ro.mask.T, -1.0, False)
     return losses.il_loss(ro), a.scorer.mean(), x.sampler.mean()
 
-  il, scorer, sampler = jax.jit(jax.jacrev(terms), compiler_options=FAST_COMPILE)(params)
+  il, scorer, sampler = jax.jit(jax.jacrev(terms))(params)
   assert max(float(np.abs(np.asarray(g)).max()) for g in jax.tree.leaves(il)) > 0
   for g in (scorer, sampler):
     for x, y in zip(jax.tree.leaves(g), jax.tree.leaves(il), strict=True):
@@ -318,7 +315,7 @@ def term_grads(setup):
     return peak, total, full
 
   names, seen = sorted(_terms(cfg)), {}
-  grads = jax.jit(grads).lower(dict.fromkeys(names, jnp.float32(0))).compile(FAST_COMPILE)
+  grads = jax.jit(grads)
 
   def call(weights: dict):
     key = tuple(float(weights.get(n, 0.0)) for n in names)
@@ -382,6 +379,8 @@ def test_follower_and_speaker_learn_a_handful_of_episodes(setup, smoke_step):
   tr = ds.splits["train"]
   lab = _placed(tr.take(np.arange(8)))
   u = _placed(unl.take(np.arange(cfg.s.unlabeled_batch)))
+  # Up to 600 steps: compiled as users' programs are, which run them ~4x faster than -O0.
+  step = step.lower(world, state, lab, u).compile(users_compile())
   from cccjax import evaluate
   run = evaluate.make_follower_eval(agents.follower, 8)
   sub = r2r.Episodes(**{f.name: (getattr(tr, f.name)[:8] if f.name not in ("has_goal",
@@ -411,8 +410,6 @@ def test_follower_and_speaker_learn_a_handful_of_episodes(setup, smoke_step):
 # follower whose terms a ccc step already holds (the sampler and the augmentation are one function
 # for every follower, `train.make_loss`); they, the base and the bt steps run with --all-presets.
 COVERING = {f"{f}_ccc" for f in ("seq2seq", "sf", "rcm")} | {"sf_aps", "sf_base"}
-# Steps other tests run too, as runs compile them (sf_base's trains 600 steps above).
-SHARED_STEPS = ("sf_ccc", "sf_base")
 
 
 @pytest.mark.parametrize("preset", [pytest.param(p, marks=SHARES_SF_CCC_STEP) if p == "sf_ccc"
@@ -425,8 +422,6 @@ def test_one_train_step_of_every_preset(setup, preset, request, smoke_step):
   cfg, agents, step = smoke_step(preset)
   state = train.init_state(cfg, agents)
   lab, u = _batches(ds, unl, cfg, 0)
-  if preset not in SHARED_STEPS:  # this test's alone: compiled for one step
-    step = step.lower(world, state, lab, u).compile(FAST_COMPILE)
   state, m = step(world, state, lab, u)
   m = jax.device_get(m)
   assert _finite(m) and _finite(state.params)
@@ -451,8 +446,7 @@ def test_bt_speaker_nll_keeps_training_the_speaker_on_labels_only(setup):
   nll_only = train.make_loss(cfg, agents, config.METHODS["base"])
   key = jax.random.key(3, impl=cfg.prng_impl)
   grad = lambda f: jax.grad(f, has_aux=True)(state.params, world, state.baselines, lab, u, key)
-  (g_bt, aux), (g_base, _) = jax.jit(lambda: (grad(loss), grad(nll_only)),
-                                     compiler_options=FAST_COMPILE)()
+  (g_bt, aux), (g_base, _) = jax.jit(lambda: (grad(loss), grad(nll_only)))()
   assert "nll" in aux and any(np.abs(g).max() > 0 for g in jax.tree.leaves(g_bt["speaker"]))
   jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7),
                g_bt["speaker"], g_base["speaker"])
