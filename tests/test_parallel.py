@@ -115,7 +115,7 @@ def _sharded_main(world_dir, cache_dir, state_dir, out_dir):
 
 
 def _run(cmd, env=None, **kw):
-  return subprocess.Popen(cmd, cwd=REPO, env=env or dict(os.environ), text=True,
+  return subprocess.Popen(cmd, cwd=REPO, env=env, text=True,  # None: this process's environment
                           stdout=subprocess.PIPE, stderr=subprocess.STDOUT, **kw)
 
 
