@@ -33,9 +33,10 @@ def parse_args(argv):
   p.add_argument("--seeds", nargs="+", type=int_at_least(0), default=[0, 1, 2])
   p.add_argument("--scale", default="cpu")
   p.add_argument("--steps", type=int_at_least(1))
-  p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
-                 help="config overrides for every run, as in run (a run directory trained with"
-                      " other values is refused)")
+  p.add_argument("--set", nargs="*", default=[], metavar="[PRESET:]FIELD=VALUE",
+                 help="config overrides for every run, as in run, or for one preset's runs with"
+                      " PRESET: before the field (a run directory trained with other values is"
+                      " refused)")
   p.add_argument("--split", default="val_unseen")
   p.add_argument("--checkpoint", choices=("final", "best"), default="final",
                  help="final: the last step's agents; best: the checkpoint of best val_unseen SR"
@@ -65,6 +66,18 @@ def presets_of(args) -> list[str]:
   return out
 
 
+def sets_of(items, preset: str) -> list[str]:
+  """The --set items that apply to `preset`'s runs: the plain ones and those prefixed with it.
+  (A prefix lets one sweep hold, say, BT with its speaker trained on beside the baseline.)"""
+  out = []
+  for item in items:
+    name, _, value = item.partition("=")
+    target, colon, field = name.rpartition(":")
+    if not colon or target == preset:
+      out.append(f"{field}={value}" if colon else item)
+  return out
+
+
 def _record_of(workdir: str) -> dict:
   """A run directory's config.json; a malformed one exits 2 naming it."""
   from cccjax.data.jsonio import read_json
@@ -84,7 +97,7 @@ def foreign_run(workdir: str, preset: str, seed: int, args) -> str | None:
   record = _record_of(workdir)
   cfg, ver = record["config"], record["versions"]
   want = dict(preset=preset, seed=seed, scale=args.scale, steps=args.steps,
-              **run_cli._parse_overrides(args.set))
+              **run_cli._parse_overrides(sets_of(args.set, preset)))
   got = {k: cfg.get(k) for k in want}
   if got != want:
     return ", ".join(f"{k} {got[k]!r} (this sweep: {want[k]!r})" for k in want if got[k] != want[k])
@@ -112,8 +125,8 @@ def train_one(args, preset: str, seed: int, workdir: str) -> dict:
             "--no-progress"]
     if args.steps:
       argv += ["--steps", str(args.steps)]
-    if args.set:
-      argv += ["--set", *args.set]
+    if sets_of(args.set, preset):
+      argv += ["--set", *sets_of(args.set, preset)]
     if args.data_dir:
       argv += ["--data_dir", args.data_dir]
     rc = run_cli.main(argv)
@@ -184,9 +197,13 @@ def paired_table(rows: list[dict], baseline: str, keys=("sr", "spl", "speaker_bl
 def check_configs(args, presets) -> str | None:
   """Why some run of the sweep could not start (a preset, scale or --set value that does not
   exist, one line naming it), or None: checked before anything is written."""
+  for item in args.set:
+    target, colon, _ = item.partition("=")[0].rpartition(":")
+    if colon and target not in presets:
+      return f"--set {item!r}: {target!r} is not a preset of this sweep ({', '.join(presets)})"
   for preset in presets:
     ns = argparse.Namespace(preset=preset, scale=args.scale, seed=0, steps=args.steps,
-                            set=args.set)
+                            set=sets_of(args.set, preset))
     try:
       run_cli.build_config(ns)
     except (UsageError, KeyError) as e:  # KeyError: a scale that does not exist

@@ -81,6 +81,9 @@ def test_paired_differences_pair_seeds_and_bound_the_mean():
     (["--scale", "huge"], "unknown scale 'huge'; valid scales: smoke, cpu, lowres, paper"),
     (["--set", "w_l2=-1"], "--set w_l2=-1: expected"),
     (["--set", "nope=1"], "--set 'nope=1': expected FIELD=VALUE"),
+    (["--presets", "sf_base", "sf_bt", "--set", "sf_ccc:w_l2=1"],
+     "'sf_ccc' is not a preset of this sweep (sf_base, sf_bt)"),
+    (["--presets", "sf_base", "sf_bt", "--set", "sf_bt:bt_speaker=nope"], "bt_speaker"),
 ])
 def test_a_sweep_that_cannot_run_exits_2_before_writing(tmp_path, capsys, argv, named):
   out = tmp_path / "sweep"
@@ -100,6 +103,24 @@ def test_a_run_trained_with_other_set_values_is_refused(tmp_path, capsys):
   assert "w_l2 2.5 (this sweep: 1)" in sweep.foreign_run(str(run_dir), "sf_ccc", 0, args)
   assert sweep.foreign_run(str(run_dir), "sf_ccc", 0, sweep.parse_args(
       ["--scale", "lowres", "--set", "w_l2=2.5"])) is None
+
+
+def test_a_preset_prefixed_set_value_applies_to_that_preset_only(tmp_path):
+  import cccjax
+  from experiments import run
+  args = sweep.parse_args(["--scale", "lowres", "--set", "sf_bt:bt_speaker=nll", "w_l2=2"])
+  assert sweep.sets_of(args.set, "sf_bt") == ["bt_speaker=nll", "w_l2=2"]
+  assert sweep.sets_of(args.set, "sf_base") == ["w_l2=2"]
+  for preset, speaker in (("sf_bt", "nll"), ("sf_base", "frozen")):
+    run_dir = tmp_path / f"{preset}-seed0"
+    run_dir.mkdir()
+    record = dict(config=dict(preset=preset, seed=0, scale="lowres", steps=None, w_l2=2,
+                              bt_speaker=speaker),
+                  versions=dict(cccjax=cccjax.__version__, format=run.FORMAT_VERSION))
+    (run_dir / "config.json").write_text(json.dumps(record))
+    assert sweep.foreign_run(str(run_dir), preset, 0, args) is None
+  assert "bt_speaker 'frozen' (this sweep: 'nll')" in sweep.foreign_run(
+      str(tmp_path / "sf_base-seed0"), "sf_bt", 0, args)
 
 
 def test_a_run_of_another_schedule_is_refused(tmp_path):
