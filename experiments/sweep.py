@@ -42,8 +42,10 @@ def parse_args(argv):
                  help="final: the last step's agents; best: the checkpoint of best val_unseen SR"
                       " (scored on val_unseen or test; needs a world with a test split)")
   p.add_argument("--out", default=os.path.join("runs", "sweep"))
-  p.add_argument("--baseline", help="a preset of the sweep: each other preset's paired"
-                 " difference to it on the same seeds, with a bootstrap 95%% interval")
+  p.add_argument("--baseline", nargs="+", default=[],
+                 help="presets of the sweep: each other preset's paired difference to the"
+                 " baseline of its follower (or to the one baseline given) on the same seeds,"
+                 " with a bootstrap 95%% interval")
   p.add_argument("--check-repeat", dest="check_repeat", action="store_true")
   p.add_argument("--collect", action="store_true",
                  help="tabulate the finished runs under --out; train nothing")
@@ -166,23 +168,32 @@ def summary_table(rows: list[dict], split: str) -> str:
   return "\n".join(lines)
 
 
-def paired_table(rows: list[dict], baseline: str, keys=("sr", "spl", "speaker_bleu4",
-                                                        "speaker_cider", "speaker_meteor"),
+def paired_table(rows: list[dict], baseline: str | list[str],
+                 keys=("sr", "spl", "speaker_bleu4", "speaker_cider", "speaker_meteor"),
                  resamples: int = 10_000) -> str:
-  """Each preset minus `baseline` on the same seeds: the mean paired difference, a bootstrap 95%
-  interval over seeds (percentile, fixed generator: the table is reproducible) and how many
-  seeds are positive."""
+  """Each preset minus its baseline on the same seeds: the mean paired difference, a bootstrap
+  95% interval over seeds (percentile, fixed generator: the table is reproducible) and how many
+  seeds are positive. With several baselines (Table 1) a preset is paired with the one of its
+  follower, and presets of a follower with none are left out."""
+  from cccjax.config import PRESETS
+  baselines = [baseline] if isinstance(baseline, str) else list(baseline)
   by = {(r["preset"], r["seed"]): r for r in rows}
-  lines = [f"Paired differences to {baseline} (same seeds): mean [bootstrap 95% interval],"
-           " seeds above zero", "", "| preset | seeds | " + " | ".join(keys) + " |",
-           "|---" * (len(keys) + 2) + "|"]
+  several = len(baselines) > 1
+  lines = [f"Paired differences to {', '.join(baselines)} (same seeds"
+           + (", same follower" if several else "") + "): mean [bootstrap 95% interval],"
+           " seeds above zero", "", "| preset | " + ("baseline | " if several else "")
+           + "seeds | " + " | ".join(keys) + " |", "|---" * (len(keys) + 2 + several) + "|"]
   for preset in dict.fromkeys(r["preset"] for r in rows):
-    seeds = sorted(s for p, s in by if p == preset and (baseline, s) in by)
-    if preset == baseline or not seeds:
+    base = baselines[0] if not several else next(
+        (b for b in baselines if PRESETS[b][0] == PRESETS[preset][0]), None)
+    if base is None or preset in baselines:
+      continue
+    seeds = sorted(s for p, s in by if p == preset and (base, s) in by)
+    if not seeds:
       continue
     cells = []
     for k in keys:
-      pairs = [(by[preset, s][k], by[baseline, s][k]) for s in seeds]
+      pairs = [(by[preset, s][k], by[base, s][k]) for s in seeds]
       d = np.array([a - b for a, b in pairs if a is not None and b is not None], float)
       if not len(d):
         cells.append("n/a")
@@ -190,7 +201,8 @@ def paired_table(rows: list[dict], baseline: str, keys=("sr", "spl", "speaker_bl
       boot = np.random.default_rng(0).choice(d, (resamples, len(d))).mean(1)
       lo, hi = np.percentile(boot, [2.5, 97.5])
       cells.append(f"{d.mean():+.3f} [{lo:+.3f}, {hi:+.3f}] {int((d > 0).sum())}/{len(d)}")
-    lines.append(f"| {preset} | {len(seeds)} | " + " | ".join(cells) + " |")
+    lines.append(f"| {preset} | " + (f"{base} | " if several else "") + f"{len(seeds)} | "
+                 + " | ".join(cells) + " |")
   return "\n".join(lines)
 
 
@@ -201,6 +213,13 @@ def check_configs(args, presets) -> str | None:
     target, colon, _ = item.partition("=")[0].rpartition(":")
     if colon and target not in presets:
       return f"--set {item!r}: {target!r} is not a preset of this sweep ({', '.join(presets)})"
+  from cccjax.config import PRESETS
+  for b in args.baseline:
+    if b not in presets:
+      return f"--baseline {b}: not a preset of this sweep ({', '.join(presets)})"
+  followers = [PRESETS[b][0] for b in args.baseline if b in PRESETS]
+  if len(args.baseline) > 1 and len(set(followers)) < len(followers):
+    return f"--baseline {' '.join(args.baseline)}: two baselines of one follower"
   for preset in presets:
     ns = argparse.Namespace(preset=preset, scale=args.scale, seed=0, steps=args.steps,
                             set=sets_of(args.set, preset))

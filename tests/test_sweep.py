@@ -76,6 +76,18 @@ def test_paired_differences_pair_seeds_and_bound_the_mean():
   assert sweep.paired_table(rows, "sf_base") == table  # a fixed bootstrap generator
 
 
+def test_with_several_baselines_each_preset_is_paired_with_its_followers():
+  rows = [dict(preset=p, seed=s, sr=v) for p, s, v in
+          [("rcm_base", 0, 0.20), ("rcm_ccc", 0, 0.25), ("seq2seq_base", 0, 0.10),
+           ("seq2seq_ccc", 0, 0.08), ("sf_ccc", 0, 0.5)]]
+  table = sweep.paired_table(rows, ["seq2seq_base", "rcm_base"], keys=("sr",))
+  cells = {line.split("|")[1].strip(): [c.strip() for c in line.strip("|").split("|")]
+           for line in table.splitlines() if line.startswith("| ") and "---" not in line}
+  assert cells["rcm_ccc"][1:4] == ["rcm_base", "1", "+0.050 [+0.050, +0.050] 1/1"]
+  assert cells["seq2seq_ccc"][1:4] == ["seq2seq_base", "1", "-0.020 [-0.020, -0.020] 0/1"]
+  assert "sf_ccc" not in cells and "rcm_base" not in cells  # no sf baseline given
+
+
 @pytest.mark.parametrize("argv, named", [
     (["--preset", "sf_nope"], "unknown preset 'sf_nope'"),
     (["--scale", "huge"], "unknown scale 'huge'; valid scales: smoke, cpu, lowres, paper"),
@@ -84,6 +96,8 @@ def test_paired_differences_pair_seeds_and_bound_the_mean():
     (["--presets", "sf_base", "sf_bt", "--set", "sf_ccc:w_l2=1"],
      "'sf_ccc' is not a preset of this sweep (sf_base, sf_bt)"),
     (["--presets", "sf_base", "sf_bt", "--set", "sf_bt:bt_speaker=nope"], "bt_speaker"),
+    (["--presets", "sf_base", "sf_bt", "--baseline", "rcm_base"], "--baseline rcm_base: not a"),
+    (["--presets", "sf_base", "sf_bt", "--baseline", "sf_base", "sf_bt"], "two baselines of one"),
 ])
 def test_a_sweep_that_cannot_run_exits_2_before_writing(tmp_path, capsys, argv, named):
   out = tmp_path / "sweep"
