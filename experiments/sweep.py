@@ -68,16 +68,17 @@ def presets_of(args) -> list[str]:
   return out
 
 
+def _split_set(item: str) -> tuple[str | None, str]:
+  """A --set item as (the preset its PRESET: prefix names or None, FIELD=VALUE)."""
+  name, sep, value = item.partition("=")
+  target, colon, field = name.rpartition(":")
+  return (target, f"{field}{sep}{value}") if colon else (None, item)
+
+
 def sets_of(items, preset: str) -> list[str]:
   """The --set items that apply to `preset`'s runs: the plain ones and those prefixed with it.
   (A prefix lets one sweep hold, say, BT with its speaker trained on beside the baseline.)"""
-  out = []
-  for item in items:
-    name, _, value = item.partition("=")
-    target, colon, field = name.rpartition(":")
-    if not colon or target == preset:
-      out.append(f"{field}={value}" if colon else item)
-  return out
+  return [field for target, field in map(_split_set, items) if target in (None, preset)]
 
 
 def _record_of(workdir: str) -> dict:
@@ -127,8 +128,8 @@ def train_one(args, preset: str, seed: int, workdir: str) -> dict:
             "--no-progress"]
     if args.steps:
       argv += ["--steps", str(args.steps)]
-    if sets_of(args.set, preset):
-      argv += ["--set", *sets_of(args.set, preset)]
+    if sets := sets_of(args.set, preset):
+      argv += ["--set", *sets]
     if args.data_dir:
       argv += ["--data_dir", args.data_dir]
     rc = run_cli.main(argv)
@@ -210,8 +211,8 @@ def check_configs(args, presets) -> str | None:
   """Why some run of the sweep could not start (a preset, scale or --set value that does not
   exist, one line naming it), or None: checked before anything is written."""
   for item in args.set:
-    target, colon, _ = item.partition("=")[0].rpartition(":")
-    if colon and target not in presets:
+    target, _ = _split_set(item)
+    if target is not None and target not in presets:
       return f"--set {item!r}: {target!r} is not a preset of this sweep ({', '.join(presets)})"
   from cccjax.config import PRESETS
   for b in args.baseline:
