@@ -496,4 +496,6 @@ def test_the_pretraining_is_the_scales_or_a_third_of_a_shortened_run():
   assert (cfg("cpu").num_steps, cfg("cpu").pretrain_steps) == (700, 400)  # the main run
   assert cfg("cpu", 1200).pretrain_steps == 400  # Table 4's budget: 400, then 800 of the method
   assert cfg("cpu", 30).pretrain_steps == 10 and cfg("lowres").pretrain_steps == 400
+  wide = cfg("lowres2")  # lowres with a larger selection split: the same schedule
+  assert (wide.s.world, wide.num_steps, wide.pretrain_steps) == ("lowres2", 1200, 400)
   assert config.make_config("sf_base", "cpu").pretrain_steps == 0

@@ -298,3 +298,23 @@ def test_ensure_world_regenerates_when_a_size_changes(tmp_path):
   assert is_complete(path, "tiny", 3) and not is_complete(path, "tiny", 3, make_config("tiny"))
   assert ensure_world(str(tmp_path), "tiny", 3) == path
   assert is_complete(path, "tiny", 3, make_config("tiny"))
+
+
+def test_a_larger_val_unseen_split_leaves_training_and_test_paths_unchanged():
+  """`lowres2` is `lowres` with more val_unseen houses and paths (README, The low-resource
+  protocol): the training episodes must be the same, and test the same paths."""
+  from cccjax.data.synthetic.world import build_world
+  base, wide = make_config("lowres"), make_config("lowres2")
+  differ = {f for f in base.__dataclass_fields__ if getattr(base, f) != getattr(wide, f)}
+  assert differ == {"name", "val_unseen_houses", "val_unseen_paths"}
+  small = make_config("tiny")
+  bigger = make_config("tiny", overrides=dict(val_unseen_houses=small.val_unseen_houses + 1,
+                                              val_unseen_paths=2 * small.val_unseen_paths))
+  episodes = lambda w, split, words: sorted(
+      (ep.house, ep.path, ep.heading) + ((tuple(texts),) if words else ())
+      for _, ep, texts, _ in w.episodes if ep.split == split)
+  a, b = build_world(small, 0), build_world(bigger, 0)
+  for split in ("train", "val_seen"):
+    assert episodes(a, split, True) == episodes(b, split, True)
+  assert episodes(a, "test", False) == episodes(b, "test", False)
+  assert episodes(a, "val_unseen", False) != episodes(b, "val_unseen", False)
