@@ -47,8 +47,8 @@ _SCALES = {
                 speaker_dropout=0.3),
     "smoke": dict(wemb=16, hidden=32, aemb=8, low_aemb=8, dot_dim=16),
 }
-_SCALES["lowres"] = _SCALES["cpu"]  # the low-resource protocol changes the data, not the models
-_SCALES["lowres2"] = _SCALES["cpu"]
+# The low-resource protocols change the data, not the models.
+_SCALES["lowres"] = _SCALES["lowres2"] = _SCALES["cpu"]
 
 
 def model_config(scale: str, vocab_size: int, **overrides) -> ModelConfig:

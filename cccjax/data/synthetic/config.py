@@ -105,13 +105,6 @@ SIZES: dict[str, WorldConfig] = {
         floor_probs=(0.5, 0.5), floor_area=(100.0, 180.0),
         train_paths=200, val_seen_paths=150, val_unseen_paths=250, test_paths=500,
         feature_dim=64),
-    # `lowres` with val_unseen as large as test (10 houses, 500 paths): checkpoint selection on 750
-    # episodes of 6 houses picked evaluation noise (README, The low-resource protocol).
-    "lowres2": WorldConfig(
-        name="lowres2", train_houses=4, val_unseen_houses=10, test_houses=10,
-        floor_probs=(0.5, 0.5), floor_area=(100.0, 180.0),
-        train_paths=200, val_seen_paths=150, val_unseen_paths=500, test_paths=500,
-        feature_dim=64),
     # R2R scale (61 / 11 / 18 scans; 4,675 / 340 / 783 / 1,391 paths).
     "large": WorldConfig(
         name="large", train_houses=60, val_unseen_houses=11, test_houses=18,
@@ -119,6 +112,12 @@ SIZES: dict[str, WorldConfig] = {
         train_paths=4680, val_seen_paths=340, val_unseen_paths=783, test_paths=1391,
         feature_dim=128, vocab_min_count=5),
 }
+
+
+# `lowres` with val_unseen as large as test (10 houses, 500 paths): checkpoint selection on 750
+# episodes of 6 houses picked evaluation noise (README, The low-resource protocol).
+SIZES["lowres2"] = dataclasses.replace(SIZES["lowres"], name="lowres2", val_unseen_houses=10,
+                                       val_unseen_paths=500)
 
 
 def make_config(size: str | WorldConfig, feature_dim: int | None = None,
