@@ -16,7 +16,7 @@ from typing import Any, Callable, Mapping
 from cccjax.constants import ADV_FORMS, BT_SPEAKERS, CREATOR_MIXES, LAMBDA_LOGITS
 
 FOLLOWERS = ("seq2seq", "sf", "rcm")
-SCALES = ("smoke", "cpu", "lowres", "lowres2", "paper")
+SCALES = ("smoke", "cpu", "lowres", "lowres2", "lowres3", "paper")
 
 
 _CHOICES = dict(disc_loss=("bce", "difference"), creator_logit=LAMBDA_LOGITS, creator_mix=CREATOR_MIXES,
@@ -165,6 +165,8 @@ SCALE_SETTINGS["lowres"] = dataclasses.replace(SCALE_SETTINGS["cpu"], world="low
                                                eval_every=100)
 # `lowres2`: the same on the `lowres2` world, whose val_unseen split (selection) is as large as test.
 SCALE_SETTINGS["lowres2"] = dataclasses.replace(SCALE_SETTINGS["lowres"], world="lowres2")
+# `lowres3`: on the `lowres3` world, whose unlabeled paths also come from 36 houses without labels.
+SCALE_SETTINGS["lowres3"] = dataclasses.replace(SCALE_SETTINGS["lowres"], world="lowres3")
 
 
 @dataclasses.dataclass(frozen=True)

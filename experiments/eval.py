@@ -245,7 +245,7 @@ def label_paths(args) -> None:
   cfg, ds, agents, state, _ = restore_run(args.run, [], args.checkpoint, args.data_dir,
                                           args.features, args.cache_dir)
   world = sim.make_world(ds.graphs(), ds.features)
-  paths = r2r.sample_paths(ds.arrays, ds.index, ds.split_scans("train"), args.label_paths,
+  paths = r2r.sample_paths(ds.arrays, ds.index, ds.augmentation_scans(), args.label_paths,
                            seed=args.seed, min_edges=cfg.path_min_edges,
                            max_edges=cfg.path_max_edges)
   # Choice: greedy instructions (deterministic; EnvDrop's file came from its speaker's decoding).

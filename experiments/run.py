@@ -376,7 +376,7 @@ def unlabeled_paths(cfg, ds):
   that no pair of training viewpoints meets are a UsageError naming them."""
   from cccjax.data import r2r
   try:
-    return r2r.sample_paths(ds.arrays, ds.index, ds.split_scans("train"),
+    return r2r.sample_paths(ds.arrays, ds.index, ds.augmentation_scans(),
                             num=max(len(ds.splits["train"]), 1000), seed=cfg.seed,
                             min_edges=cfg.path_min_edges, max_edges=cfg.path_max_edges)
   except r2r.EpisodeError as err:

@@ -3,6 +3,8 @@
 Layout (real R2R and the synthetic world alike):
   DIR/connectivity/<scan>_connectivity.json   DIR/annotations/R2R_<split>.json
   DIR/vocab/train_vocab.txt                   DIR/features/ (optional feature store)
+  DIR/annotations/unlabeled_scans.txt (optional): scans in no split whose paths augmentation may
+  sample (cycle_u, BT, APS), one per line
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ class Dataset:
   splits: Mapping[str, r2r.Episodes]
   features: np.ndarray | None  # (R, 36, F) memory-mapped store, None for angle features only
   feat_row: np.ndarray  # (S, N) int32 store row of every viewpoint
+  unlabeled_scans: tuple[str, ...] = ()  # DIR/annotations/unlabeled_scans.txt
 
   @property
   def feature_dim(self) -> int:
@@ -37,6 +40,26 @@ class Dataset:
 
   def split_scans(self, split: str) -> list[str]:
     return sorted({self.index.scans[s] for s in self.splits[split].scan})
+
+  def augmentation_scans(self) -> list[str]:
+    """Where unlabeled paths are sampled: the train scans and the unlabeled ones."""
+    return sorted(set(self.split_scans("train")) | set(self.unlabeled_scans))
+
+
+UNLABELED_SCANS = os.path.join("annotations", "unlabeled_scans.txt")
+
+
+def read_unlabeled_scans(root: str, index: graphs.GraphIndex) -> tuple[str, ...]:
+  """DIR/annotations/unlabeled_scans.txt's scans (none when absent); each needs a graph."""
+  path = os.path.join(root, UNLABELED_SCANS)
+  if not os.path.exists(path):
+    return ()
+  with open(path) as f:
+    scans = [line.strip() for line in f]
+  for n, scan in enumerate(scans, 1):
+    if scan:
+      index.scan_id(scan, f"{path}: line {n}: ")
+  return tuple(s for s in scans if s)
 
 
 def resolve_features(root: str, features: str | None) -> str | None:
@@ -81,4 +104,5 @@ def load_dataset(root: str, splits: Sequence[str] = r2r.SPLITS, features: str | 
     store = feature_store.open_store(store_path)
     feats, rows = store.features, store.row
   return Dataset(root=root, arrays=arrays, index=index, vocab=voc, splits=episodes,
-                 features=feats, feat_row=graphs.feature_row_table(arrays, index, rows))
+                 features=feats, feat_row=graphs.feature_row_table(arrays, index, rows),
+                 unlabeled_scans=read_unlabeled_scans(root, index))

@@ -48,11 +48,11 @@ _SCALES = {
     "smoke": dict(wemb=16, hidden=32, aemb=8, low_aemb=8, dot_dim=16),
 }
 # The low-resource protocols change the data, not the models.
-_SCALES["lowres"] = _SCALES["lowres2"] = _SCALES["cpu"]
+_SCALES["lowres"] = _SCALES["lowres2"] = _SCALES["lowres3"] = _SCALES["cpu"]
 
 
 def model_config(scale: str, vocab_size: int, **overrides) -> ModelConfig:
-  """The sizes of one named scale ('smoke', 'cpu', 'lowres', 'paper'), with optional overrides."""
+  """The sizes of one named scale (config.SCALES), with optional overrides."""
   if scale not in _SCALES:
     raise ValueError(f"unknown model scale {scale!r}; expected one of {sorted(_SCALES)}")
   return ModelConfig(vocab_size=vocab_size, **{**_SCALES[scale], **overrides})

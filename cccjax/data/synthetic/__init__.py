@@ -13,6 +13,9 @@ Everything is generated from a seed and written in exactly the layout of real R2
                                               (REFERENCE C2). Unlike real R2R, the synthetic test
                                               split keeps its full paths and distances, so it can
                                               be scored locally.
+  DIR/annotations/unlabeled_scans.txt         (only with unlabeled_houses > 0) scans in no split,
+                                              one per line: augmentation samples paths there as
+                                              well as in the train scans
   DIR/vocab/train_vocab.txt                   <PAD>, <UNK>, <EOS>, then train words with count >=
                                               vocab_min_count by descending count, ties alphabetical
   DIR/features/                               feature store (cccjax.data.features), float16,
@@ -37,7 +40,8 @@ landmarks.json maps every path_id (as a string) to
 A landmark instance is the object an instruction refers to (the sofa passed, the fridge stopped at,
 the staircase climbed); other objects of the same category are not counted.
 
-House ids: syntrNN (train, also val_seen), synvuNN (val_unseen), synteNN (test).
+House ids: syntrNN (train, also val_seen), synvuNN (val_unseen), synteNN (test), synunNN
+(unlabeled).
 
 Public API: `generate_world(out_dir, size, seed, feature_dim=None, overrides=None) -> stats`,
 `ensure_world(cache_dir, size, seed, feature_dim=None) -> path`, `world_stats(dir)`, `SIZES`,

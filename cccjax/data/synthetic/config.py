@@ -35,6 +35,9 @@ class WorldConfig:
   min_path_len: int = 4  # viewpoints, start and goal included
   max_path_len: int = 7
   instructions_per_path: int = 3
+  # Houses with graphs and features but no instructions (synunNN): only augmentation samples paths
+  # there (DIR/annotations/unlabeled_scans.txt).
+  unlabeled_houses: int = 0
   min_goal_distance: float = 5.0  # metres along the graph; keeps goals out of the 3 m success radius
 
   @property
@@ -57,6 +60,9 @@ class WorldConfig:
       v = getattr(self, field)
       if not isinstance(v, int) or v < 1:
         bad(field, "needs at least one house (an integer >= 1)")
+    if isinstance(self.unlabeled_houses, bool) or not isinstance(self.unlabeled_houses, int) \
+        or self.unlabeled_houses < 0:
+      bad("unlabeled_houses", "must be an integer >= 0")
     for field in ("train_paths", "val_seen_paths", "val_unseen_paths", "test_paths"):
       v = getattr(self, field)
       if not isinstance(v, int) or v < 1:
@@ -118,6 +124,9 @@ SIZES: dict[str, WorldConfig] = {
 # episodes of 6 houses picked evaluation noise (README, The low-resource protocol).
 SIZES["lowres2"] = dataclasses.replace(SIZES["lowres"], name="lowres2", val_unseen_houses=10,
                                        val_unseen_paths=500)
+# `lowres2` plus 36 houses without instructions, so that augmentation's sampled paths see 40 houses
+# (as many as `small` trains in) while the labelled data stays in 4.
+SIZES["lowres3"] = dataclasses.replace(SIZES["lowres2"], name="lowres3", unlabeled_houses=36)
 
 
 def make_config(size: str | WorldConfig, feature_dim: int | None = None,

@@ -22,9 +22,11 @@ from cccjax.data.synthetic.language import Describer, Mention, build_vocab
 from cccjax.data.synthetic.render import Rendered, appearance_codes, landmark_views, render_house
 
 SPLITS = ("train", "val_seen", "val_unseen", "test")
-# House groups: (name, config field, scan id prefix). val_seen reuses the train houses.
+# House groups: (name, config field, scan id prefix). val_seen reuses the train houses; the
+# unlabeled ones hold no split (appended last: the other groups' streams and bytes stay as they were).
 GROUPS = (("train", "train_houses", "syntr"), ("val_unseen", "val_unseen_houses", "synvu"),
-          ("test", "test_houses", "synte"))
+          ("test", "test_houses", "synte"), ("unlabeled", "unlabeled_houses", "synun"))
+UNLABELED_SCANS = "annotations/unlabeled_scans.txt"
 # Independent random streams, so changing one part (say the grammar) leaves the others' bytes alone.
 STREAM_HOUSE, STREAM_PATHS, STREAM_RENDER, STREAM_LANG, STREAM_IDS = range(1, 6)
 MANIFEST = "world.json"
@@ -61,7 +63,8 @@ def build_world(cfg: WorldConfig, seed: int) -> World:
       houses[group].append(build_house(rng, f"{prefix}{i:02d}", seed, n_floors, area))
 
   # Paths first: impossible length settings fail before the expensive rendering.
-  pools = {group: [PathPool(h, cfg) for h in hs] for group, hs in houses.items()}
+  pools = {group: [PathPool(h, cfg) for h in hs] for group, hs in houses.items()
+           if group != "unlabeled"}
   for group in pools:
     check_pools(pools[group], cfg, group)
   raw: list[Episode] = []
@@ -183,6 +186,9 @@ def write_world(world: World, out_dir: str, size_name: str) -> dict:
     landmarks[str(pid)] = _landmark_record(house, rend, ep, mentions)
   for split, items in by_split.items():
     _write_json(os.path.join(out_dir, "annotations", f"R2R_{split}.json"), items, indent=2)
+  if groups["unlabeled"]:
+    with open(os.path.join(out_dir, UNLABELED_SCANS), "w") as f:
+      f.write("".join(f"{h.scan}\n" for h in groups["unlabeled"]))
   vocab = build_vocab((t for it in by_split["train"] for t in it["instructions"]),
                       cfg.vocab_min_count)
   with open(os.path.join(out_dir, "vocab", "train_vocab.txt"), "w") as f:
@@ -257,7 +263,7 @@ def generate_world(out_dir: str, size: str | WorldConfig, seed: int,
                    overrides: Mapping[str, Any] | None = None) -> dict:
   """Generates a world into out_dir (replacing its generated files); returns its statistics.
 
-  size: "tiny" | "small" | "large" or a WorldConfig; overrides: WorldConfig fields to change.
+  size: a name in SIZES or a WorldConfig; overrides: WorldConfig fields to change.
   Raises ValueError naming the setting for settings that cannot work.
   """
   cfg = make_config(size, feature_dim, overrides)
