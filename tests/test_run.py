@@ -498,4 +498,6 @@ def test_the_pretraining_is_the_scales_or_a_third_of_a_shortened_run():
   assert cfg("cpu", 30).pretrain_steps == 10 and cfg("lowres").pretrain_steps == 400
   wide = cfg("lowres2")  # lowres with a larger selection split: the same schedule
   assert (wide.s.world, wide.num_steps, wide.pretrain_steps) == ("lowres2", 1200, 400)
+  more = cfg("lowres3")  # lowres2 with unlabeled houses: the same schedule
+  assert (more.s.world, more.num_steps, more.pretrain_steps) == ("lowres3", 1200, 400)
   assert config.make_config("sf_base", "cpu").pretrain_steps == 0

@@ -90,7 +90,7 @@ def test_with_several_baselines_each_preset_is_paired_with_its_followers():
 
 @pytest.mark.parametrize("argv, named", [
     (["--preset", "sf_nope"], "unknown preset 'sf_nope'"),
-    (["--scale", "huge"], "unknown scale 'huge'; valid scales: smoke, cpu, lowres, lowres2, paper"),
+    (["--scale", "huge"], "unknown scale 'huge'; valid scales: smoke, cpu, lowres, lowres2, lowres3, paper"),
     (["--set", "w_l2=-1"], "--set w_l2=-1: expected"),
     (["--set", "nope=1"], "--set 'nope=1': expected FIELD=VALUE"),
     (["--presets", "sf_base", "sf_bt", "--set", "sf_ccc:w_l2=1"],

@@ -318,3 +318,48 @@ def test_a_larger_val_unseen_split_leaves_training_and_test_paths_unchanged():
     assert episodes(a, split, True) == episodes(b, split, True)
   assert episodes(a, "test", False) == episodes(b, "test", False)
   assert episodes(a, "val_unseen", False) != episodes(b, "val_unseen", False)
+
+
+def test_unlabeled_houses_add_scans_for_augmentation_and_change_nothing_else(tmp_path):
+  """`unlabeled_houses` adds graphs and features in no split (`lowres3` is `lowres2` plus 36):
+  the splits, landmarks, vocabulary and the other houses' features stay byte for byte, and
+  augmentation (run.unlabeled_paths) samples paths there as well as in the train scans."""
+  from cccjax import config
+  from cccjax.data import dataset
+  from experiments import run as run_cli
+  base, more = make_config("lowres2"), make_config("lowres3")
+  differ = {f for f in base.__dataclass_fields__ if getattr(base, f) != getattr(more, f)}
+  assert differ == {"name", "unlabeled_houses"}
+  plain, extra = str(tmp_path / "plain"), str(tmp_path / "extra")
+  generate_world(plain, "tiny", 0)
+  generate_world(extra, "tiny", 0, overrides=dict(unlabeled_houses=2))
+  for rel in ("annotations/R2R_train.json", "annotations/R2R_val_seen.json",
+              "annotations/R2R_val_unseen.json", "annotations/R2R_test.json", "landmarks.json",
+              "vocab/train_vocab.txt"):
+    assert Path(plain, rel).read_bytes() == Path(extra, rel).read_bytes(), rel
+  assert not Path(plain, "annotations/unlabeled_scans.txt").exists()
+  assert Path(extra, "annotations/unlabeled_scans.txt").read_text() == "synun00\nsynun01\n"
+  a, b = open_store(os.path.join(plain, "features")), open_store(os.path.join(extra, "features"))
+  assert set(a.row) < set(b.row)
+  for key in list(a.row)[:: max(1, len(a.row) // 20)]:
+    np.testing.assert_array_equal(a.features[a.row[key]], b.features[b.row[key]])
+  ds = dataset.load_dataset(extra, features="none")
+  assert ds.unlabeled_scans == ("synun00", "synun01")
+  assert not set(ds.unlabeled_scans) & {ds.index.scans[s] for e in ds.splits.values()
+                                         for s in e.scan}
+  assert ds.augmentation_scans() == sorted(ds.split_scans("train") + ["synun00", "synun01"])
+  cfg = config.make_config("sf_bt", "smoke")
+  drawn = {ds.index.scans[s] for s in run_cli.unlabeled_paths(cfg, ds).scan}
+  assert drawn == set(ds.augmentation_scans())
+  ds = dataset.load_dataset(plain, features="none")
+  assert ds.unlabeled_scans == () and ds.augmentation_scans() == ds.split_scans("train")
+
+
+def test_an_unknown_unlabeled_scan_names_the_file_and_line(tmp_path):
+  from cccjax.data import dataset
+  from cccjax.data.graphs import GraphError
+  root = str(tmp_path / "w")
+  generate_world(root, "tiny", 0, overrides=dict(unlabeled_houses=1))
+  Path(root, "annotations/unlabeled_scans.txt").write_text("synun00\nnosuchscan\n")
+  with pytest.raises(GraphError, match=r"unlabeled_scans.txt: line 2: scan 'nosuchscan' has no"):
+    dataset.load_dataset(root, features="none")
