@@ -355,11 +355,17 @@ def test_unlabeled_houses_add_scans_for_augmentation_and_change_nothing_else(tmp
   assert ds.unlabeled_scans == () and ds.augmentation_scans() == ds.split_scans("train")
 
 
-def test_an_unknown_unlabeled_scan_names_the_file_and_line(tmp_path):
-  from cccjax.data import dataset
+def test_an_unknown_or_evaluation_unlabeled_scan_names_the_file_and_line(tmp_path):
+  from cccjax.data import dataset, r2r
   from cccjax.data.graphs import GraphError
   root = str(tmp_path / "w")
   generate_world(root, "tiny", 0, overrides=dict(unlabeled_houses=1))
   Path(root, "annotations/unlabeled_scans.txt").write_text("synun00\nnosuchscan\n")
   with pytest.raises(GraphError, match=r"unlabeled_scans.txt: line 2: scan 'nosuchscan' has no"):
     dataset.load_dataset(root, features="none")
+  Path(root, "annotations/unlabeled_scans.txt").write_text("synun00\nsynte00\n")
+  with pytest.raises(r2r.EpisodeError, match=r"unlabeled_scans.txt: line 2: scan 'synte00' holds"
+                                             r" test episodes"):
+    dataset.load_dataset(root, features="none")
+  Path(root, "annotations/unlabeled_scans.txt").write_text("synun00\nsyntr00\n")  # harmless
+  assert dataset.load_dataset(root, features="none").unlabeled_scans == ("synun00", "syntr00")

@@ -49,16 +49,24 @@ class Dataset:
 UNLABELED_SCANS = os.path.join("annotations", "unlabeled_scans.txt")
 
 
-def read_unlabeled_scans(root: str, index: graphs.GraphIndex) -> tuple[str, ...]:
-  """DIR/annotations/unlabeled_scans.txt's scans (none when absent); each needs a graph."""
+def read_unlabeled_scans(root: str, index: graphs.GraphIndex,
+                         splits: Mapping[str, r2r.Episodes]) -> tuple[str, ...]:
+  """DIR/annotations/unlabeled_scans.txt's scans (none when absent). Each needs a graph and must
+  hold no episode of an evaluation split (val_unseen, test): augmenting there would train on the
+  houses that selection and scoring read."""
   path = os.path.join(root, UNLABELED_SCANS)
   if not os.path.exists(path):
     return ()
+  held = {index.scans[s]: name for name, e in splits.items() if name not in ("train", "val_seen")
+          for s in np.unique(e.scan)}
   with open(path) as f:
     scans = [line.strip() for line in f]
   for n, scan in enumerate(scans, 1):
     if scan:
       index.scan_id(scan, f"{path}: line {n}: ")
+      if scan in held:
+        raise r2r.EpisodeError(f"{path}: line {n}: scan {scan!r} holds {held[scan]} episodes;"
+                               " augmentation there would train on evaluation houses")
   return tuple(s for s in scans if s)
 
 
@@ -105,4 +113,4 @@ def load_dataset(root: str, splits: Sequence[str] = r2r.SPLITS, features: str | 
     feats, rows = store.features, store.row
   return Dataset(root=root, arrays=arrays, index=index, vocab=voc, splits=episodes,
                  features=feats, feat_row=graphs.feature_row_table(arrays, index, rows),
-                 unlabeled_scans=read_unlabeled_scans(root, index))
+                 unlabeled_scans=read_unlabeled_scans(root, index, episodes))

@@ -13,6 +13,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from cccjax.data.dataset import UNLABELED_SCANS
 from cccjax.data.features import write_store
 from cccjax.data.synthetic import stats as stats_mod
 from cccjax.data.synthetic.config import GENERATOR_VERSION, WorldConfig, make_config
@@ -26,7 +27,6 @@ SPLITS = ("train", "val_seen", "val_unseen", "test")
 # unlabeled ones hold no split (appended last: the other groups' streams and bytes stay as they were).
 GROUPS = (("train", "train_houses", "syntr"), ("val_unseen", "val_unseen_houses", "synvu"),
           ("test", "test_houses", "synte"), ("unlabeled", "unlabeled_houses", "synun"))
-UNLABELED_SCANS = "annotations/unlabeled_scans.txt"
 # Independent random streams, so changing one part (say the grammar) leaves the others' bytes alone.
 STREAM_HOUSE, STREAM_PATHS, STREAM_RENDER, STREAM_LANG, STREAM_IDS = range(1, 6)
 MANIFEST = "world.json"
