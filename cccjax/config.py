@@ -13,14 +13,14 @@ import types
 import typing
 from typing import Any, Callable, Mapping
 
-from cccjax.constants import ADV_FORMS, BT_SPEAKERS, CREATOR_MIXES, LAMBDA_LOGITS
+from cccjax.constants import ADV_FORMS, BT_SPEAKERS, CREATOR_MIXES, L2_FORMS, LAMBDA_LOGITS
 
 FOLLOWERS = ("seq2seq", "sf", "rcm")
 SCALES = ("smoke", "cpu", "lowres", "lowres2", "lowres3", "paper")
 
 
 _CHOICES = dict(disc_loss=("bce", "difference"), creator_logit=LAMBDA_LOGITS, creator_mix=CREATOR_MIXES,
-                bt_speaker=BT_SPEAKERS, adv_form=ADV_FORMS,
+                bt_speaker=BT_SPEAKERS, adv_form=ADV_FORMS, l2_form=L2_FORMS,
                 prng_impl=("rbg", "threefry2x32", "unsafe_rbg"), instructions=("paired", "unrelated"),
                 follower=FOLLOWERS, scale=SCALES)
 
@@ -192,6 +192,9 @@ class Config:
   # Eq. 12's weight on L_ℓ2 as RMS (losses.creator_l2). Choice (measured, README): 2.5; at 1 the
   # follower's IL on Ē outpushed it on every view and λ drifted towards keep-everything.
   w_l2: float = 2.5
+  # "rms" (Eq. 12's norm, per view); "mean": mean λ, whose push is the same on every view where
+  # the RMS's grows with λ_k (losses.creator_l2).
+  l2_form: str = "rms"
   w_adv: float = 1.0
   adv_form: str = "minimax"  # or "nonsaturating": -log d(V̄) (losses.creator_adv)
   creator_logit: str = "centred"  # or "paper": λ's logit as Eq. 11 writes it (models/creator.py)

@@ -31,6 +31,8 @@ CREATOR_MIXES = ("convex", "norm")
 BT_SPEAKERS = ("frozen", "nll")
 # The creator's L_adv: the paper's log(1 - d(V̄)) or the non-saturating -log d(V̄) (losses.py).
 ADV_FORMS = ("minimax", "nonsaturating")
+# The creator's L_ℓ2: the root-mean-square of λ (Eq. 12's norm over the views) or its mean (ℓ1).
+L2_FORMS = ("rms", "mean")
 
 # Vocabulary specials: PAD/UNK/EOS are the first lines of the R2R vocab files; BOS is appended.
 PAD = 0

@@ -120,12 +120,18 @@ def update_baseline(baseline, count, scores, momentum: float = 0.9):
   return jax.lax.stop_gradient(new), count + 1
 
 
-def creator_l2(lam, lam_mask):
-  """L_ℓ2 = ||λ||₂ over the route's views, per episode, normalised by the number of views
-  (choice: root-mean-square, so the weight does not scale with route length)."""
-  sq = jnp.sum(lam ** 2 * lam_mask[..., None], axis=(-1, -2))
+def creator_l2(lam, lam_mask, form: str = "rms"):
+  """L_ℓ2 over the route's views, per episode. "rms": ||λ||₂ normalised by the number of views
+  (choice: root-mean-square, so the weight does not scale with route length); its push on λ_k is
+  λ_k / (n·RMS), larger on the views kept more. "mean": mean λ (λ ≥ 0, so ||λ||₁ / n), the same
+  push 1/n on every view."""
   n = jnp.maximum(lam_mask.sum(-1) * lam.shape[-1], 1)
-  return jnp.sqrt(sq / n + _EPS)
+  if form == "rms":
+    sq = jnp.sum(lam ** 2 * lam_mask[..., None], axis=(-1, -2))
+    return jnp.sqrt(sq / n + _EPS)
+  if form == "mean":
+    return jnp.sum(lam * lam_mask[..., None], axis=(-1, -2)) / n
+  raise ValueError(f"unknown L_l2 form {form!r}; expected 'rms' or 'mean'")
 
 
 def creator_adv(logit_cf, form: str = "minimax"):

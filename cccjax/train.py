@@ -321,7 +321,7 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
       aux["lambda"] = lam_mean
       creator_loss = 0.0
       if method.creator_l2:
-        aux["creator_l2"] = losses.creator_l2(lam, route.mask).mean()
+        aux["creator_l2"] = losses.creator_l2(lam, route.mask, cfg.l2_form).mean()
         creator_loss += cfg.w_l2 * aux["creator_l2"]
       if method.creator_adv:
         cf_act = cre.rebuild_action(cf_pano, route.act, route.act_view)

@@ -398,7 +398,7 @@ BAD_VALUES = dict(
     w_cf_task=("one", "-1e-3"), w_l2=("false", "NaN"), w_adv=("{}", "-1"), w_disc=("x", "Infinity"),
     clip_norm=("big", "0"), env_dropout=("half", "1"), baseline_momentum=("0.9.1", "1.5"),
     creator_logit=("3", "sigmoid"), creator_mix=("1", "max"), disc_loss=("1", "hinge"),
-    bt_speaker=("0", "thawed"), adv_form=("1", "hinge"), w_aps=("big", "-1"),
+    bt_speaker=("0", "thawed"), adv_form=("1", "hinge"), l2_form=("2", "l1"), w_aps=("big", "-1"),
     unlabeled_batch=("4.5", "0"), path_min_edges=("four", "0"), path_max_edges=("[6]", "-6"),
     prng_impl=("0", "philox"),
     instructions=("true", "shuffled"))

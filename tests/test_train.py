@@ -465,6 +465,20 @@ def test_creator_adv_forms_push_d_up_and_only_the_nonsaturating_one_when_d_has_w
     losses.creator_adv(logits, "hinge")
 
 
+def test_creator_l2_rms_pushes_with_lambda_and_mean_pushes_every_view_alike():
+  lam = jnp.array([[[0.8, 0.4], [0.2, 0.6]], [[0.5, 0.5], [0.9, 0.9]]])  # (B=2, P=2, views=2)
+  mask = jnp.array([[True, True], [True, False]])  # episode 1: its second position is padding
+  g_rms = jax.grad(lambda l: losses.creator_l2(l, mask, "rms").sum())(lam)
+  g_mean = jax.grad(lambda l: losses.creator_l2(l, mask, "mean").sum())(lam)
+  rms0 = float(jnp.sqrt(jnp.mean(lam[0] ** 2)))
+  np.testing.assert_allclose(g_rms[0], lam[0] / (4 * rms0), rtol=1e-4)  # ∝ λ_k
+  np.testing.assert_allclose(g_mean[0], jnp.full((2, 2), 0.25), rtol=1e-6)  # 1/n everywhere
+  np.testing.assert_allclose(g_mean[1], [[0.5, 0.5], [0.0, 0.0]], rtol=1e-6)  # padding: none
+  np.testing.assert_allclose(losses.creator_l2(lam, mask, "mean"), [0.5, 0.5], rtol=1e-6)
+  with pytest.raises(ValueError, match="unknown L_l2 form"):
+    losses.creator_l2(lam, mask, "l1")
+
+
 def test_discriminator_loss_forms_order_real_above_counterfactual():
   real, cf = jnp.array([2.0, 1.0]), jnp.array([-1.0, 0.5])
   for form in ("bce", "difference"):
