@@ -269,8 +269,11 @@ class Config:
 
   def to_json(self) -> dict[str, Any]:
     d = dataclasses.asdict(self)
-    if not d["aug_labels"]:  # added later: written only when set, so older runs still resume
+    # Fields added later are written only when set, so that older runs still resume.
+    if not d["aug_labels"]:
       del d["aug_labels"]
+    if d["l2_form"] == "rms":
+      del d["l2_form"]
     return d
 
   @staticmethod

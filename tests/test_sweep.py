@@ -105,33 +105,51 @@ def test_a_sweep_that_cannot_run_exits_2_before_writing(tmp_path, capsys, argv, 
   assert named in capsys.readouterr().err and not out.exists()
 
 
-def test_a_run_trained_with_other_set_values_is_refused(tmp_path, capsys):
+def _record(preset, scale, schedule=None, **settings):
+  """A config.json of this code's run of `preset` at `scale` with `settings` (every field)."""
   import cccjax
+  from cccjax import config as config_lib
   from experiments import run
+  record = dict(config=config_lib.make_config(preset, scale, seed=0, **settings).to_json(),
+                versions=dict(cccjax=cccjax.__version__, format=run.FORMAT_VERSION))
+  if schedule:
+    record["schedule"] = schedule
+  return json.dumps(record)
+
+
+def test_a_run_trained_with_other_set_values_is_refused(tmp_path, capsys):
   run_dir = tmp_path / "sweep" / "sf_ccc-seed0"
   run_dir.mkdir(parents=True)
-  record = dict(config=dict(preset="sf_ccc", seed=0, scale="lowres", steps=None, w_l2=2.5),
-                versions=dict(cccjax=cccjax.__version__, format=run.FORMAT_VERSION))
-  (run_dir / "config.json").write_text(json.dumps(record))
+  (run_dir / "config.json").write_text(_record("sf_ccc", "lowres", w_l2=2.5))
   args = sweep.parse_args(["--scale", "lowres", "--set", "w_l2=1"])
   assert "w_l2 2.5 (this sweep: 1)" in sweep.foreign_run(str(run_dir), "sf_ccc", 0, args)
   assert sweep.foreign_run(str(run_dir), "sf_ccc", 0, sweep.parse_args(
       ["--scale", "lowres", "--set", "w_l2=2.5"])) is None
 
 
+def test_a_run_from_before_a_default_changed_is_refused(tmp_path):
+  """No --set names the setting, but the run was trained when its default was another: the
+  sweep does not count it as its own."""
+  run_dir = tmp_path / "sf_ccc-seed0"
+  run_dir.mkdir()
+  args = sweep.parse_args(["--scale", "lowres3"])
+  (run_dir / "config.json").write_text(_record("sf_ccc", "lowres3"))
+  assert sweep.foreign_run(str(run_dir), "sf_ccc", 0, args) is None
+  (run_dir / "config.json").write_text(_record("sf_ccc", "lowres3", w_l2=1.0))
+  assert "w_l2 1.0 (this code: 2.5)" in sweep.foreign_run(str(run_dir), "sf_ccc", 0, args)
+  (run_dir / "config.json").write_text(_record("sf_ccc", "lowres3", l2_form="mean"))
+  assert "l2_form 'mean' (this code: None)" in sweep.foreign_run(str(run_dir), "sf_ccc", 0, args)
+
+
 def test_a_preset_prefixed_set_value_applies_to_that_preset_only(tmp_path):
-  import cccjax
-  from experiments import run
   args = sweep.parse_args(["--scale", "lowres", "--set", "sf_bt:bt_speaker=nll", "w_l2=2"])
   assert sweep.sets_of(args.set, "sf_bt") == ["bt_speaker=nll", "w_l2=2"]
   assert sweep.sets_of(args.set, "sf_base") == ["w_l2=2"]
   for preset, speaker in (("sf_bt", "nll"), ("sf_base", "frozen")):
     run_dir = tmp_path / f"{preset}-seed0"
     run_dir.mkdir()
-    record = dict(config=dict(preset=preset, seed=0, scale="lowres", steps=None, w_l2=2,
-                              bt_speaker=speaker),
-                  versions=dict(cccjax=cccjax.__version__, format=run.FORMAT_VERSION))
-    (run_dir / "config.json").write_text(json.dumps(record))
+    (run_dir / "config.json").write_text(_record(preset, "lowres", w_l2=2.0,
+                                                 bt_speaker=speaker))
     assert sweep.foreign_run(str(run_dir), preset, 0, args) is None
   assert "bt_speaker 'frozen' (this sweep: 'nll')" in sweep.foreign_run(
       str(tmp_path / "sf_base-seed0"), "sf_bt", 0, args)
@@ -140,16 +158,12 @@ def test_a_preset_prefixed_set_value_applies_to_that_preset_only(tmp_path):
 def test_a_run_of_another_schedule_is_refused(tmp_path):
   """The cpu scale's default budget changed (1,200 to 700 steps): a run recorded with the former
   schedule is not collected as this sweep's, though both have steps=None in their config."""
-  import cccjax
-  from experiments import run
   run_dir = tmp_path / "sweep" / "sf_ccc-seed0"
   run_dir.mkdir(parents=True)
-  record = dict(config=dict(preset="sf_ccc", seed=0, scale="cpu", steps=None),
-                schedule=dict(steps=1200, pretrain_steps=400),
-                versions=dict(cccjax=cccjax.__version__, format=run.FORMAT_VERSION))
-  (run_dir / "config.json").write_text(json.dumps(record))
+  (run_dir / "config.json").write_text(
+      _record("sf_ccc", "cpu", schedule=dict(steps=1200, pretrain_steps=400)))
   args = sweep.parse_args(["--scale", "cpu"])
   assert "schedule {'steps': 1200" in sweep.foreign_run(str(run_dir), "sf_ccc", 0, args)
-  record["schedule"] = dict(steps=700, pretrain_steps=400)
-  (run_dir / "config.json").write_text(json.dumps(record))
+  (run_dir / "config.json").write_text(
+      _record("sf_ccc", "cpu", schedule=dict(steps=700, pretrain_steps=400)))
   assert sweep.foreign_run(str(run_dir), "sf_ccc", 0, args) is None
