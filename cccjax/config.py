@@ -37,6 +37,7 @@ _BOUNDS: dict[str, _Bound] = dict(
     path_max_edges=_AT_LEAST_1, lr=_POSITIVE, clip_norm=_POSITIVE,
     il_weight=_NON_NEGATIVE, il_weight_aug=_NON_NEGATIVE, w_cycle=_NON_NEGATIVE,
     w_cf_task=_NON_NEGATIVE, w_l2=_NON_NEGATIVE, w_adv=_NON_NEGATIVE, w_disc=_NON_NEGATIVE,
+    w_disc_mismatch=_NON_NEGATIVE,
     w_aps=_NON_NEGATIVE,
     env_dropout=_FRACTION, baseline_momentum=_FRACTION)
 
@@ -200,6 +201,10 @@ class Config:
   creator_logit: str = "centred"  # or "paper": λ's logit as Eq. 11 writes it (models/creator.py)
   creator_mix: str = "convex"  # or "norm": each mixed view keeps the interpolated norm (creator.mix)
   w_disc: float = 1.0
+  # Choice (paper: d "estimates the alignment between environments and instruction-action
+  # pairs"): with a weight > 0, the real route with another episode's instruction is a negative
+  # for d as well as Ē, so that d judges (V, X, A) together and not only whether V was mixed.
+  w_disc_mismatch: float = 0.0
   disc_loss: str = "bce"  # or "difference": the paper's d(V̄) - d(V) as written (losses.py)
   clip_norm: float = 40.0
   env_dropout: float = 0.4  # BT environmental dropout (REFERENCE B3)
@@ -274,6 +279,8 @@ class Config:
       del d["aug_labels"]
     if d["l2_form"] == "rms":
       del d["l2_form"]
+    if not d["w_disc_mismatch"]:
+      del d["w_disc_mismatch"]
     return d
 
   @staticmethod

@@ -146,6 +146,16 @@ def creator_adv(logit_cf, form: str = "minimax"):
   raise ValueError(f"unknown L_adv form {form!r}; expected 'minimax' or 'nonsaturating'")
 
 
+def discriminator_negative(logit, form: str = "bce"):
+  """d's loss on one more kind of negative (a real route with another episode's instruction), in
+  the form of `discriminator_loss`: minimising it lowers d there."""
+  if form == "difference":
+    return jnp.mean(jax.nn.sigmoid(logit))
+  if form == "bce":
+    return jnp.mean(jax.nn.softplus(logit))
+  raise ValueError(f"unknown discriminator loss {form!r}; expected 'bce' or 'difference'")
+
+
 def discriminator_loss(logit_cf, logit_real, form: str = "bce"):
   """The discriminator learns d(V, X, A) > d(V̄, X, A). form "difference" is the paper's
   d(V̄) - d(V) as written; "bce" (default) is its logistic form, real -> 1, counterfactual -> 0.

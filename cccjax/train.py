@@ -335,6 +335,12 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
         aux["creator_adv"] = losses.creator_adv(d_fool, cfg.adv_form).mean()
         creator_loss += cfg.w_adv * aux["creator_adv"]
         total += cfg.w_disc * aux["disc"]
+        if cfg.w_disc_mismatch:  # the real route, the next episode's instruction (B > 1: never its own)
+          d_mis = dis.logits(params["discriminator"], route.pano, route.act, route.mask,
+                             jnp.roll(X, 1, axis=0), jnp.roll(Xm, 1, axis=0), k(12), True)
+          aux["d_mismatch"] = jax.nn.sigmoid(d_mis).mean()
+          aux["disc_mismatch"] = losses.discriminator_negative(d_mis, cfg.disc_loss)
+          total += cfg.w_disc * cfg.w_disc_mismatch * aux["disc_mismatch"]
       total += creator_loss
     per_env, aux_u = env_terms(params, world, _cat([lab] * E), scene, k(1), baselines["f"][:E],
                                baselines["s"][:E], E, unl if method.cycle_u else None,

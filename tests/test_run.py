@@ -396,6 +396,7 @@ BAD_VALUES = dict(
     seed=("1.5", "-1"), steps=("two", "0"), batch=("2.5", "0"), lr=("fast", "0"),
     il_weight=("true", "-0.2"), il_weight_aug=("[1]", "-1"), w_cycle=("null", "-1"),
     w_cf_task=("one", "-1e-3"), w_l2=("false", "NaN"), w_adv=("{}", "-1"), w_disc=("x", "Infinity"),
+    w_disc_mismatch=("much", "-1"),
     clip_norm=("big", "0"), env_dropout=("half", "1"), baseline_momentum=("0.9.1", "1.5"),
     creator_logit=("3", "sigmoid"), creator_mix=("1", "max"), disc_loss=("1", "hinge"),
     bt_speaker=("0", "thawed"), adv_form=("1", "hinge"), l2_form=("2", "l1"), w_aps=("big", "-1"),

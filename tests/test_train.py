@@ -452,6 +452,26 @@ def test_bt_speaker_nll_keeps_training_the_speaker_on_labels_only(setup):
                g_bt["speaker"], g_base["speaker"])
 
 
+def test_mismatched_instructions_are_a_negative_that_trains_the_discriminator_only(setup):
+  ds, world, unl = setup
+  cfg = config.make_config("sf_ccc", "smoke", w_disc_mismatch=0.5)
+  agents = train.make_agents(cfg, len(ds.vocab), ds.feature_dim)
+  state = train.init_state(cfg, agents)
+  lab, u = _batches(ds, unl, cfg, 0)
+  loss = train.make_loss(cfg, agents, cfg.method)
+  term = lambda p: loss(p, world, state.baselines, lab, u, jax.random.key(1))[1]["disc_mismatch"]
+  aux = jax.jit(lambda p: loss(p, world, state.baselines, lab, u, jax.random.key(1))[1])(
+      state.params)
+  g = jax.jit(jax.grad(term))(state.params)
+  moved = {a for a in g if any(np.abs(x).max() > 0 for x in jax.tree.leaves(g[a]))}
+  assert moved == {"discriminator"}
+  # softplus(logit) with d = sigmoid(logit) is -log(1 - d): at least -log(1 - mean d) by Jensen
+  assert float(aux["disc_mismatch"]) >= -np.log(1 - float(aux["d_mismatch"])) - 1e-6
+  assert "disc_mismatch" not in jax.eval_shape(
+      lambda p: train.make_loss(config.make_config("sf_ccc", "smoke"), agents, cfg.method)(
+          p, world, state.baselines, lab, u, jax.random.key(1))[1], state.params)
+
+
 def test_creator_adv_forms_push_d_up_and_only_the_nonsaturating_one_when_d_has_won():
   logits = jnp.array([-12.0, 0.0, 3.0])  # d(V̄) about 6e-6 (the discriminator has won), 0.5, 0.95
   for form in ("minimax", "nonsaturating"):
