@@ -46,6 +46,9 @@ def parse_args(argv):
                  help="presets of the sweep: each other preset's paired difference to the"
                  " baseline of its follower (or to the one baseline given) on the same seeds,"
                  " with a bootstrap 95%% interval")
+  p.add_argument("--baseline_dir",
+                 help="where the --baseline presets' runs are (default: --out), so that a sweep of"
+                 " variants in a directory of their own pairs with an existing baseline's runs")
   p.add_argument("--check-repeat", dest="check_repeat", action="store_true")
   p.add_argument("--collect", action="store_true",
                  help="tabulate the finished runs under --out; train nothing")
@@ -220,6 +223,8 @@ def check_configs(args, presets) -> str | None:
     if target is not None and target not in presets:
       return f"--set {item!r}: {target!r} is not a preset of this sweep ({', '.join(presets)})"
   from cccjax.config import PRESETS
+  if args.baseline_dir and not args.baseline:
+    return "--baseline_dir: names where the --baseline presets' runs are; give --baseline"
   for b in args.baseline:
     if b not in presets:
       return f"--baseline {b}: not a preset of this sweep ({', '.join(presets)})"
@@ -246,7 +251,8 @@ def main(argv=None) -> int:
   rows, missing = [], []
   for preset in presets_of(args):
     for seed in args.seeds:
-      workdir = os.path.join(args.out, f"{preset}-seed{seed}")
+      root = args.baseline_dir if args.baseline_dir and preset in args.baseline else args.out
+      workdir = os.path.join(root, f"{preset}-seed{seed}")
       if args.collect and not os.path.exists(os.path.join(workdir, "results.json")):
         missing.append(f"{preset} seed {seed}")
         continue

@@ -167,3 +167,25 @@ def test_a_run_of_another_schedule_is_refused(tmp_path):
   (run_dir / "config.json").write_text(
       _record("sf_ccc", "cpu", schedule=dict(steps=700, pretrain_steps=400)))
   assert sweep.foreign_run(str(run_dir), "sf_ccc", 0, args) is None
+
+
+def _finished(run_dir, preset, scale, sr, **settings):
+  """A finished run directory: this code's config.json and a results.json scoring `sr`."""
+  run_dir.mkdir(parents=True)
+  (run_dir / "config.json").write_text(_record(preset, scale, **settings))
+  scores = dict(follower={k: sr for k in sweep.FOLLOWER}, speaker={k: 0.2 for k in sweep.SPEAKER})
+  (run_dir / "results.json").write_text(json.dumps(
+      dict(preset=preset, seed=0, splits=dict(val_unseen=scores), creator=None)))
+
+
+def test_variants_in_their_own_directory_pair_with_the_baseline_dir(tmp_path, capsys):
+  _finished(tmp_path / "base" / "sf_base-seed0", "sf_base", "lowres3", 0.15)
+  _finished(tmp_path / "variant" / "sf_ccc-seed0", "sf_ccc", "lowres3", 0.19, w_l2=3.5)
+  argv = ["--presets", "sf_base", "sf_ccc", "--seeds", "0", "--scale", "lowres3", "--collect",
+          "--set", "sf_ccc:w_l2=3.5", "--baseline", "sf_base", "--out", str(tmp_path / "variant")]
+  assert sweep.main(argv + ["--baseline_dir", str(tmp_path / "base")]) == 0
+  assert "| sf_ccc | 1 | +0.040 [+0.040, +0.040] 1/1 |" in capsys.readouterr().out
+  assert sweep.main(argv) == 0  # without it the baseline's runs are looked for under --out
+  assert "Not finished: sf_base seed 0" in capsys.readouterr().out
+  assert sweep.main(argv[:-6] + ["--out", str(tmp_path), "--baseline_dir", "x"]) == 2
+  assert "give --baseline" in capsys.readouterr().err
