@@ -24,6 +24,9 @@ _CHOICES = dict(disc_loss=("bce", "difference"), creator_logit=LAMBDA_LOGITS, cr
                 prng_impl=("rbg", "threefry2x32", "unsafe_rbg"), instructions=("paired", "unrelated"),
                 follower=FOLLOWERS, scale=SCALES)
 
+# Config fields added after runs were recorded: config.json omits them at their defaults.
+_ADDED_LATER = ("aug_labels", "l2_form", "w_disc_mismatch")
+
 _Bound = tuple[str, Callable[[Any], bool]]
 _AT_LEAST_1: _Bound = ("an integer >= 1", lambda v: v >= 1)
 _POSITIVE: _Bound = ("a finite number > 0", lambda v: v > 0)
@@ -275,12 +278,9 @@ class Config:
   def to_json(self) -> dict[str, Any]:
     d = dataclasses.asdict(self)
     # Fields added later are written only when set, so that older runs still resume.
-    if not d["aug_labels"]:
-      del d["aug_labels"]
-    if d["l2_form"] == "rms":
-      del d["l2_form"]
-    if not d["w_disc_mismatch"]:
-      del d["w_disc_mismatch"]
+    for f in dataclasses.fields(self):
+      if f.name in _ADDED_LATER and d[f.name] == f.default:
+        del d[f.name]
     return d
 
   @staticmethod

@@ -146,14 +146,19 @@ def creator_adv(logit_cf, form: str = "minimax"):
   raise ValueError(f"unknown L_adv form {form!r}; expected 'minimax' or 'nonsaturating'")
 
 
+def _fake_term(logit, form: str):
+  """d's loss, per element, on something it should call fake (minimising it lowers d there)."""
+  if form == "difference":
+    return jax.nn.sigmoid(logit)
+  if form == "bce":
+    return jax.nn.softplus(logit)
+  raise ValueError(f"unknown discriminator loss {form!r}; expected 'bce' or 'difference'")
+
+
 def discriminator_negative(logit, form: str = "bce"):
   """d's loss on one more kind of negative (a real route with another episode's instruction), in
-  the form of `discriminator_loss`: minimising it lowers d there."""
-  if form == "difference":
-    return jnp.mean(jax.nn.sigmoid(logit))
-  if form == "bce":
-    return jnp.mean(jax.nn.softplus(logit))
-  raise ValueError(f"unknown discriminator loss {form!r}; expected 'bce' or 'difference'")
+  the form of `discriminator_loss`."""
+  return jnp.mean(_fake_term(logit, form))
 
 
 def discriminator_loss(logit_cf, logit_real, form: str = "bce"):
@@ -161,8 +166,7 @@ def discriminator_loss(logit_cf, logit_real, form: str = "bce"):
   d(V̄) - d(V) as written; "bce" (default) is its logistic form, real -> 1, counterfactual -> 0.
   Choice: "bce", because the raw difference of sigmoids saturated at the cpu scale (d -> 0 for
   both within a few hundred steps)."""
+  fake = _fake_term(logit_cf, form)
   if form == "difference":
-    return jnp.mean(jax.nn.sigmoid(logit_cf) - jax.nn.sigmoid(logit_real))
-  if form == "bce":
-    return jnp.mean(jax.nn.softplus(logit_cf) + jax.nn.softplus(-logit_real))
-  raise ValueError(f"unknown discriminator loss {form!r}; expected 'bce' or 'difference'")
+    return jnp.mean(fake - jax.nn.sigmoid(logit_real))
+  return jnp.mean(fake + jax.nn.softplus(-logit_real))

@@ -325,7 +325,7 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
         creator_loss += cfg.w_l2 * aux["creator_l2"]
       if method.creator_adv:
         cf_act = cre.rebuild_action(cf_pano, route.act, route.act_view)
-        d = lambda p, v, a: dis.logits(p, v, a, route.mask, X, Xm, k(12), True)
+        d = lambda p, v, a, x=X, xm=Xm: dis.logits(p, v, a, route.mask, x, xm, k(12), True)
         sg = jax.lax.stop_gradient
         d_real = d(params["discriminator"], route.pano, route.act)
         d_cf = d(params["discriminator"], sg(cf_pano), sg(cf_act))  # d's loss: not the creator's
@@ -336,8 +336,8 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
         creator_loss += cfg.w_adv * aux["creator_adv"]
         total += cfg.w_disc * aux["disc"]
         if cfg.w_disc_mismatch:  # the real route, the next episode's instruction (B > 1: never its own)
-          d_mis = dis.logits(params["discriminator"], route.pano, route.act, route.mask,
-                             jnp.roll(X, 1, axis=0), jnp.roll(Xm, 1, axis=0), k(12), True)
+          d_mis = d(params["discriminator"], route.pano, route.act, jnp.roll(X, 1, axis=0),
+                    jnp.roll(Xm, 1, axis=0))
           aux["d_mismatch"] = jax.nn.sigmoid(d_mis).mean()
           aux["disc_mismatch"] = losses.discriminator_negative(d_mis, cfg.disc_loss)
           total += cfg.w_disc * cfg.w_disc_mismatch * aux["disc_mismatch"]

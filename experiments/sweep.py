@@ -104,15 +104,13 @@ def foreign_run(workdir: str, preset: str, seed: int, args) -> str | None:
   cfg, ver = record["config"], record["versions"]
   want = dict(preset=preset, seed=seed, scale=args.scale, steps=args.steps,
               **run_cli._parse_overrides(sets_of(args.set, preset)))
-  got = {k: cfg.get(k) for k in want}
-  if got != want:
-    return ", ".join(f"{k} {got[k]!r} (this sweep: {want[k]!r})" for k in want if got[k] != want[k])
   from cccjax import config as config_lib
   # Every setting, defaults included: a run from before a default changed is not this sweep's.
   ours = config_lib.make_config(**want).to_json()
   changed = sorted(k for k in set(cfg) | set(ours) if cfg.get(k) != ours.get(k))
   if changed:
-    return ", ".join(f"{k} {cfg.get(k)!r} (this code: {ours.get(k)!r})" for k in changed)
+    return ", ".join(f"{k} {cfg.get(k)!r} (this sweep: {want[k]!r})" if k in want else
+                     f"{k} {cfg.get(k)!r} (this code: {ours.get(k)!r})" for k in changed)
   if "schedule" in record:  # older records have none
     schedule = config_lib.make_config(preset, args.scale, steps=args.steps).schedule
     if record["schedule"] != schedule:

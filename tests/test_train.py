@@ -459,10 +459,10 @@ def test_mismatched_instructions_are_a_negative_that_trains_the_discriminator_on
   state = train.init_state(cfg, agents)
   lab, u = _batches(ds, unl, cfg, 0)
   loss = train.make_loss(cfg, agents, cfg.method)
-  term = lambda p: loss(p, world, state.baselines, lab, u, jax.random.key(1))[1]["disc_mismatch"]
-  aux = jax.jit(lambda p: loss(p, world, state.baselines, lab, u, jax.random.key(1))[1])(
-      state.params)
-  g = jax.jit(jax.grad(term))(state.params)
+  def term(p):
+    aux = loss(p, world, state.baselines, lab, u, jax.random.key(1))[1]
+    return aux["disc_mismatch"], aux
+  g, aux = jax.jit(jax.grad(term, has_aux=True))(state.params)  # one compile for both
   moved = {a for a in g if any(np.abs(x).max() > 0 for x in jax.tree.leaves(g[a]))}
   assert moved == {"discriminator"}
   # softplus(logit) with d = sigmoid(logit) is -log(1 - d): at least -log(1 - mean d) by Jensen
