@@ -201,7 +201,8 @@ class Config:
   l2_form: str = "rms"
   w_adv: float = 1.0
   adv_form: str = "minimax"  # or "nonsaturating": -log d(V̄) (losses.creator_adv)
-  creator_logit: str = "centred"  # or "paper": λ's logit as Eq. 11 writes it (models/creator.py)
+  # or "paper": λ's logit as Eq. 11 writes it; "words": also each view's best word (models/creator.py)
+  creator_logit: str = "centred"
   creator_mix: str = "convex"  # or "norm": each mixed view keeps the interpolated norm (creator.mix)
   w_disc: float = 1.0
   # Choice (paper: d "estimates the alignment between environments and instruction-action

@@ -24,7 +24,7 @@ ANGLE_FEAT_DIM = 128  # the tiled size the parameters are shaped for
 ANGLE_REPEATS = ANGLE_FEAT_DIM // ANGLE_DIM
 
 # The creator's λ logit: "centred" (the default, models/creator.py) or "paper" (Eq. 11 as written).
-LAMBDA_LOGITS = ("centred", "paper")
+LAMBDA_LOGITS = ("centred", "paper", "words")
 # How the creator mixes a view with its reference (models/creator.py: `mix`).
 CREATOR_MIXES = ("convex", "norm")
 # BT's speaker while it labels paths: frozen (EnvDrop) or still trained on the labelled data (NLL).

@@ -645,24 +645,48 @@ def test_real_init():
   assert 0.2 < float(lam.min()) and float(lam.max()) < 0.8
 
 
-@pytest.mark.parametrize("logit", ["centred", "paper"])
+@pytest.mark.parametrize("logit", ["centred", "paper", "words"])
 def test_lambda_logit_w3_ignores_a_push_on_every_view(logit):
   # The task losses on Ē and L_ℓ2 push every λ of a panorama the same way. With the centred logit
   # only its bias answers such a push; with Eq. 11's literal logit all of W3 does (and saturates).
   c = make_creator(CFG, 5, lambda_logit=logit)
   params = params_of(c)
-  params = {"params": {**params["params"], "w3": {"kernel": jnp.zeros_like(
-      params["params"]["w3"]["kernel"])}}}
+  zero = lambda w: {"kernel": jnp.zeros_like(params["params"][w]["kernel"])}
+  params = {"params": {**params["params"], "w3": zero("w3"),
+                       **({"w4": zero("w4")} if logit == "words" else {})}}
   pano, act, rm = route(5)
   pano = jnp.abs(pano)  # ResNet-like: non-negative, so every view shares a mean direction
   toks, tm = tokens_padded(8)
   mean_lam = lambda p: jnp.mean(c.create(p, pano, act, rm, pano, toks, tm)[1])
   g = jax.jit(jax.grad(mean_lam))(params)["params"]
   g_w3 = float(jnp.abs(g["w3"]["kernel"]).max())
-  if logit == "centred":
+  if logit != "paper":
     assert g_w3 < 1e-6 and abs(float(g["lam_bias"])) > 0.1  # d mean σ(b) / db ≈ 0.25
+    if logit == "words":
+      assert float(jnp.abs(g["w4"]["kernel"]).max()) < 1e-6
   else:
     assert "lam_bias" not in g and g_w3 > 1e-3
+
+
+def test_words_logit_is_each_views_best_word_match():
+  # "words": λ_k = σ(b + u^T W3 c_k + max_l x_l^T W4 c_k), c_k the view centred in its panorama,
+  # the max over the instruction's words only (padding never matches).
+  c = make_creator(CFG, 5, lambda_logit="words")
+  params = params_of(c)
+  params = {"params": {**params["params"], "w3": {"kernel": jnp.zeros_like(
+      params["params"]["w3"]["kernel"])}, "lam_bias": jnp.float32(0.3)}}
+  pano, act, rm = route(5)
+  toks, tm = tokens_padded(8)
+  _, lam = create(c, params, pano, act, rm, pano, toks, tm)
+  ctx = c.module.apply(params, toks, tm, True, method=lambda m, t, k, d: m.text(t, k, d)[0])
+  w4 = np.asarray(params["params"]["w4"]["kernel"])
+  vis = np.asarray(pano)[..., :5]
+  cen = vis - vis.mean(axis=2, keepdims=True)
+  match = np.einsum("btkf,blf->btkl", cen, np.asarray(ctx) @ w4)
+  match = np.where(np.asarray(tm)[:, None, None, :], match, -np.inf).max(-1)
+  close(lam, 1 / (1 + np.exp(-(0.3 + match))))
+  _, lam_long = create(c, params, pano, act, rm, pano, *tokens_padded(12))
+  close(lam, lam_long)
 
 
 def test_mix_formula():

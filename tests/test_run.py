@@ -375,7 +375,7 @@ def test_bad_command_lines_exit_2(tmp_path, capsys):
   assert run_cli.main(["--set", "aug_labels=true"]) == 2
   assert "not a --set field (use --aug FILE)" in capsys.readouterr().err
   assert run_cli.main(["--set", "creator_logit=sigmoid"]) == 2
-  assert "--set creator_logit=sigmoid: expected one of ('centred', 'paper')" in capsys.readouterr().err
+  assert "--set creator_logit=sigmoid: expected one of ('centred', 'paper', 'words')" in capsys.readouterr().err
   assert run_cli.main(["--list"]) == 0
   listing = capsys.readouterr().out
   assert "Table 4" in listing and "Supp. Table 5" in listing and len(listing.splitlines()) == 20

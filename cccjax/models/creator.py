@@ -4,7 +4,8 @@ Creator, per route step t and view k (only the visual F dims are mixed; the angl
   u = h^c_T,  h^c_t = LSTM^c([V_t, a_t, X_t], h^c_{t-1})              (Eq. 10)
   q_k = softmax_j(v^r_j . v_k),  g_k = sum_j q_kj v^r_j                (Eq. 11, j over V^r_t's 36 views)
   λ_k = sigmoid(u^T W3 v_k),  v̄_k = λ_k v_k + (1 - λ_k) g_k
-  (by default λ_k = sigmoid(b + u^T W3 (v_k - mean_j v_j)) on the visual dims: `lambda_logits`)
+  (by default λ_k = sigmoid(b + u^T W3 (v_k - mean_j v_j)) on the visual dims: `lambda_logits`;
+  "words" adds max_l x_l^T W4 (v_k - mean_j v_j), the view's best match among the words x_l)
 V^r_t is the panorama of another episode at the same step t, chosen by the caller (REFERENCE A6).
 λ and cf_pano are computed at every step; losses must mask them with route_mask.
 """
@@ -110,6 +111,7 @@ class CreatorModule(nn.Module):
   use_reference: bool = True  # False: Table 4 "w/o reference environment"
   # "paper": λ_k = sigmoid(u^T W3 v_k) as Eq. 11 writes it. "centred" (default): sigmoid(b + u^T W3
   # (v_k - mean_j v_j)), so W3 only sees how views differ within a panorama; see `lambda_logits`.
+  # "words": the centred logit plus each view's best match among the instruction's words.
   lambda_logit: str = "centred"
   mix_form: str = "convex"  # or "norm": see `mix`
 
@@ -133,39 +135,49 @@ class CreatorModule(nn.Module):
     self.w3 = Dense(self.feat_dim + (ANGLE_DIM if paper else 0),
                     angles_out=(self.feat_dim,) if paper else (), use_bias=False,
                     kernel_init=nn.initializers.normal((1.0 / (c.hidden * max(d, 1))) ** 0.5))
-    if self.lambda_logit == "centred":
+    if self.lambda_logit != "paper":
       self.lam_bias = self.param("lam_bias", nn.initializers.zeros, ())
+    if self.lambda_logit == "words":
+      # Choice (paper: c "adopts cross-modal co-attention"; Eq. 11 reads one u for all views): a
+      # view is kept when it matches a word, as a named landmark matches its noun. Same init as W3.
+      self.w4 = Dense(self.feat_dim, use_bias=False,
+                      kernel_init=nn.initializers.normal((1.0 / (c.hidden * d)) ** 0.5))
 
-  def lambda_logits(self, pano: jax.Array, u: jax.Array) -> jax.Array:
+  def lambda_logits(self, pano: jax.Array, u: jax.Array, ctx: jax.Array | None = None,
+                    tok_mask: jax.Array | None = None) -> jax.Array:
     """Deviation from Eq. 11 by default (measured): with the literal u^T W3 v_k, a push on every λ
     at once (the task losses on Ē up, L_ℓ2 down) moves all of W3 coherently, and under Adam the
     logits passed ±17 within 100-200 steps at the cpu scale: every λ saturated at 1 (L_ℓ2 weight
     0.1-0.5) or 0 (weight 1), with zero gradient afterwards. Centring the views per panorama makes
     W3's gradient vanish for a view-uniform push, which a scalar bias takes instead, so W3 learns
     only which views to keep."""
-    # pano: (B, T, 36, D); u: (B, H) -> (B, T, 36) logits
+    # pano: (B, T, 36, D); u: (B, H); ctx: (B, L, H); tok_mask: (B, L) -> (B, T, 36) logits
     w = self.w3(u)
     if self.lambda_logit == "paper":
       return jnp.einsum("btkd,bd->btk", pano, w)
     vis = pano[..., :self.feat_dim]
     centred = vis - vis.mean(axis=2, keepdims=True)
-    return self.lam_bias + jnp.einsum("btkd,bd->btk", centred, w)
+    logits = self.lam_bias + jnp.einsum("btkd,bd->btk", centred, w)
+    if self.lambda_logit == "words":
+      match = jnp.einsum("btkf,blf->btkl", centred, self.w4(ctx))
+      logits += jnp.max(jnp.where(tok_mask[:, None, None, :], match, -jnp.inf), axis=-1)
+    return logits
 
   def descriptor(self, pano: jax.Array, act: jax.Array, route_mask: jax.Array, tokens: jax.Array,
-                 tok_mask: jax.Array, train: bool = False) -> jax.Array:
-    # -> u (B, H): the route LSTM's state at each route's last valid step (Eq. 10)
+                 tok_mask: jax.Array, train: bool = False) -> tuple[jax.Array, jax.Array]:
+    # -> u (B, H): the route LSTM's state at each route's last valid step (Eq. 10); ctx (B, L, H)
     det = not train
     ctx, state = self.text(tokens, tok_mask, det)
     state, _ = self.route(state, (pano, act, route_mask), ctx, tok_mask)
-    return self.drop(state.h, deterministic=det)
+    return self.drop(state.h, deterministic=det), ctx
 
   def create(self, pano: jax.Array, act: jax.Array, route_mask: jax.Array,
              ref_pano: jax.Array | None, tokens: jax.Array, tok_mask: jax.Array,
              train: bool = False) -> tuple[jax.Array, jax.Array]:
     # pano, ref_pano: (B, T, 36, D); act: (B, T, D); route_mask: (B, T) bool -> cf_pano, lam (B, T, 36)
     check_view_dim(pano, self.feat_dim, "pano")
-    u = self.descriptor(pano, act, route_mask, tokens, tok_mask, train)
-    lam = jax.nn.sigmoid(self.lambda_logits(pano, u))
+    u, ctx = self.descriptor(pano, act, route_mask, tokens, tok_mask, train)
+    lam = jax.nn.sigmoid(self.lambda_logits(pano, u, ctx, tok_mask))
     ref = ref_pano if self.use_reference else None
     return mix(pano, ref, lam, self.feat_dim, self.mix_form), lam
 
