@@ -669,8 +669,8 @@ def test_lambda_logit_w3_ignores_a_push_on_every_view(logit):
 
 
 def test_words_logit_is_each_views_best_word_match():
-  # "words": λ_k = σ(b + u^T W3 c_k + max_l x_l^T W4 c_k), c_k the view centred in its panorama,
-  # the max over the instruction's words only (padding never matches).
+  # "words": λ_k = σ(b + u^T W3 c_k + m_k - mean_j m_j), m_k = max_l x_l^T W4 c_k, c_k the view
+  # centred in its panorama, the max over the instruction's words only (padding never matches).
   c = make_creator(CFG, 5, lambda_logit="words")
   params = params_of(c)
   params = {"params": {**params["params"], "w3": {"kernel": jnp.zeros_like(
@@ -684,9 +684,16 @@ def test_words_logit_is_each_views_best_word_match():
   cen = vis - vis.mean(axis=2, keepdims=True)
   match = np.einsum("btkf,blf->btkl", cen, np.asarray(ctx) @ w4)
   match = np.where(np.asarray(tm)[:, None, None, :], match, -np.inf).max(-1)
+  match -= match.mean(axis=2, keepdims=True)
   close(lam, 1 / (1 + np.exp(-(0.3 + match))))
   _, lam_long = create(c, params, pano, act, rm, pano, *tokens_padded(12))
   close(lam, lam_long)
+  # The same push on every view's logit moves b alone, whatever W4 is (a max over words is not
+  # zero-mean over the views; its centring makes it so).
+  logits = lambda p: c.module.apply(p, pano, act, rm, toks, tm, method=lambda m, v, a, r, t, k: (
+      m.lambda_logits(v, *m.descriptor(v, a, r, t, k), k)))
+  g = jax.grad(lambda p: jnp.mean(logits(p)))(params)["params"]
+  assert float(jnp.abs(g["w4"]["kernel"]).max()) < 1e-6 and abs(float(g["lam_bias"]) - 1) < 1e-5
 
 
 def test_mix_formula():

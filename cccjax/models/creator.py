@@ -5,7 +5,8 @@ Creator, per route step t and view k (only the visual F dims are mixed; the angl
   q_k = softmax_j(v^r_j . v_k),  g_k = sum_j q_kj v^r_j                (Eq. 11, j over V^r_t's 36 views)
   λ_k = sigmoid(u^T W3 v_k),  v̄_k = λ_k v_k + (1 - λ_k) g_k
   (by default λ_k = sigmoid(b + u^T W3 (v_k - mean_j v_j)) on the visual dims: `lambda_logits`;
-  "words" adds max_l x_l^T W4 (v_k - mean_j v_j), the view's best match among the words x_l)
+  "words" adds m_k - mean_j m_j, m_k = max_l x_l^T W4 (v_k - mean_j v_j): the view's best match
+  among the instruction's words x_l, relative to the panorama's mean match)
 V^r_t is the panorama of another episode at the same step t, chosen by the caller (REFERENCE A6).
 λ and cf_pano are computed at every step; losses must mask them with route_mask.
 """
@@ -160,7 +161,10 @@ class CreatorModule(nn.Module):
     logits = self.lam_bias + jnp.einsum("btkd,bd->btk", centred, w)
     if self.lambda_logit == "words":
       match = jnp.einsum("btkf,blf->btkl", centred, self.w4(ctx))
-      logits += jnp.max(jnp.where(tok_mask[:, None, None, :], match, -jnp.inf), axis=-1)
+      best = jnp.max(jnp.where(tok_mask[:, None, None, :], match, -jnp.inf), axis=-1)
+      # Centred over the panorama as well: a max over words is positive on every view, so uncentred
+      # a push to keep every view grew W4 and took λ to 0.98 by step 750 (measured, lowres3).
+      logits += best - best.mean(axis=2, keepdims=True)
     return logits
 
   def descriptor(self, pano: jax.Array, act: jax.Array, route_mask: jax.Array, tokens: jax.Array,
