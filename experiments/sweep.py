@@ -160,6 +160,60 @@ def row_of(results: dict, split: str, checkpoint: str = "final") -> dict:
           "creator_auc": creator.get("auc")}
 
 
+# The creator's target (issue: keep-weights that neither saturate nor drift to all-keep): mean λ
+# below 0.5 on the views that show no named landmark, and λ's landmark AUC at least 0.7.
+CREATOR_TARGET = dict(keep_other_below=0.5, auc_at_least=0.7)
+D_WINDOW = 200  # d on E and on Ē: the mean over the train records of a run's last 200 steps
+
+
+def creator_row(results: dict, workdir: str) -> dict | None:
+  """A counterfactual run's creator at its last step: d on E / on Ē (metrics.jsonl), λ on the
+  landmark and on the other views, AUC (results.json) and whether the target is met; None
+  without a creator record (no creator, or no landmark truth: real data)."""
+  c = results.get("creator") or {}
+  if c.get("auc") is None:
+    return None
+  path = os.path.join(workdir, "metrics.jsonl")
+  last = results["steps"] - D_WINDOW
+  d_real, d_cf = [], []
+  with open(path) as f:
+    for i, line in enumerate(f, 1):
+      try:
+        r = json.loads(line)
+      except json.JSONDecodeError as e:
+        raise SystemExit(f"error: {path} line {i}: not JSON ({e.msg})") from None
+      if r.get("kind") == "train" and r["step"] > last and "d_cf" in r:
+        d_real.append(r["d_real"])
+        d_cf.append(r["d_cf"])
+  t = CREATOR_TARGET
+  return dict(d_real=float(np.mean(d_real)) if d_real else None,
+              d_cf=float(np.mean(d_cf)) if d_cf else None,
+              keep_landmark=c["keep_landmark"], keep_other=c["keep_other"], auc=c["auc"],
+              target=c["keep_other"] < t["keep_other_below"] and c["auc"] >= t["auc_at_least"])
+
+
+def creator_table(runs: list[tuple[str, int, dict]]) -> str:
+  """One line per run with a creator (preset, seed, creator_row), then per preset how many of
+  its seeds meet the target."""
+  if not runs:
+    return ""
+  f = lambda v: "n/a" if v is None else f"{v:.3f}"
+  t = CREATOR_TARGET
+  lines = [f"Creator at the last step (d: mean over the last {D_WINDOW} steps; target: λ on the"
+           f" other views below {t['keep_other_below']} and AUC at least {t['auc_at_least']})", "",
+           "| preset | seed | d on E / on Ē | λ on landmark views | λ on other views | AUC |"
+           " target met |", "|---|---|---|---|---|---|---|"]
+  for preset, seed, c in runs:
+    lines.append(f"| {preset} | {seed} | {f(c['d_real'])} / {f(c['d_cf'])} |"
+                 f" {f(c['keep_landmark'])} | {f(c['keep_other'])} | {f(c['auc'])} |"
+                 f" {'yes' if c['target'] else 'no'} |")
+  lines.append("")
+  for preset in dict.fromkeys(p for p, _, _ in runs):
+    met = [c["target"] for p, _, c in runs if p == preset]
+    lines.append(f"- {preset}: target met in {sum(met)} of {len(met)} seeds")
+  return "\n".join(lines)
+
+
 def summary_table(rows: list[dict], split: str) -> str:
   keys = list(FOLLOWER) + [f"speaker_{k}" for k in SPEAKER] + ["creator_auc"]
   lines = [f"{split}, mean ± std over seeds", "",
@@ -246,7 +300,7 @@ def main(argv=None) -> int:
     print(f"error: {why}", file=sys.stderr)
     return 2
   os.makedirs(args.out, exist_ok=True)
-  rows, missing = [], []
+  rows, missing, creators = [], [], []
   for preset in presets_of(args):
     for seed in args.seeds:
       root = args.baseline_dir if args.baseline_dir and preset in args.baseline else args.out
@@ -259,6 +313,8 @@ def main(argv=None) -> int:
         args.scale, args.steps = first["scale"], first["steps"]
       res = train_one(args, preset, seed, workdir)
       rows.append(dict(preset=preset, seed=seed, **row_of(res, args.split, args.checkpoint)))
+      if (c := creator_row(res, workdir)) is not None:
+        creators.append((preset, seed, c))
   if not rows:
     print(f"error: no finished run under {args.out}", file=sys.stderr)
     return 2
@@ -270,6 +326,8 @@ def main(argv=None) -> int:
                                             ", checkpoint of best val_unseen SR"))
   if args.baseline:
     table += "\n\n" + paired_table(rows, args.baseline)
+  if creators:
+    table += "\n\n" + creator_table(creators)
   if missing:
     table += "\n\nNot finished: " + ", ".join(missing) + "."
   if args.check_repeat and not args.collect:

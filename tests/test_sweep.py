@@ -189,3 +189,26 @@ def test_variants_in_their_own_directory_pair_with_the_baseline_dir(tmp_path, ca
   assert "Not finished: sf_base seed 0" in capsys.readouterr().out
   assert sweep.main(argv[:-6] + ["--out", str(tmp_path), "--baseline_dir", "x"]) == 2
   assert "give --baseline" in capsys.readouterr().err
+
+
+def test_the_creator_table_reads_d_from_the_last_steps_and_counts_the_target(tmp_path):
+  runs = []
+  for seed, (other, auc) in enumerate([(0.45, 0.71), (0.50, 0.80), (0.30, 0.69)]):
+    run_dir = tmp_path / f"sf_ccc-seed{seed}"
+    run_dir.mkdir()
+    lines = [dict(kind="train", step=s, d_real=1.0 if s > 800 else 0.0, d_cf=s / 1000)
+             for s in range(50, 1001, 50)] + [dict(kind="eval", step=1000)]
+    (run_dir / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in lines))
+    res = dict(steps=1000, creator=dict(keep_landmark=0.7, keep_other=other, auc=auc))
+    runs.append(("sf_ccc", seed, sweep.creator_row(res, str(run_dir))))
+  c = runs[0][2]
+  assert c["d_real"] == 1.0 and c["d_cf"] == pytest.approx(0.925)  # steps 850-1000
+  assert [r[2]["target"] for r in runs] == [True, False, False]  # λ 0.50 and AUC 0.69 miss it
+  table = sweep.creator_table(runs)
+  assert "| sf_ccc | 0 | 1.000 / 0.925 | 0.700 | 0.450 | 0.710 | yes |" in table
+  assert "- sf_ccc: target met in 1 of 3 seeds" in table
+  assert sweep.creator_row(dict(steps=1000, creator=None), str(tmp_path)) is None
+  (tmp_path / "sf_ccc-seed0" / "metrics.jsonl").write_text('{"kind": "train"\n')
+  with pytest.raises(SystemExit, match="sf_ccc-seed0/metrics.jsonl line 1: not JSON"):
+    sweep.creator_row(dict(steps=1000, creator=dict(keep_landmark=0.7, keep_other=0.4,
+                                                    auc=0.8)), str(tmp_path / "sf_ccc-seed0"))
