@@ -174,6 +174,8 @@ def creator_row(results: dict, workdir: str) -> dict | None:
   if c.get("auc") is None:
     return None
   path = os.path.join(workdir, "metrics.jsonl")
+  if not os.path.exists(path):
+    raise SystemExit(f"error: {path}: missing (a finished run with a creator writes it)")
   last = results["steps"] - D_WINDOW
   d_real, d_cf = [], []
   with open(path) as f:
@@ -195,8 +197,6 @@ def creator_row(results: dict, workdir: str) -> dict | None:
 def creator_table(runs: list[tuple[str, int, dict]]) -> str:
   """One line per run with a creator (preset, seed, creator_row), then per preset how many of
   its seeds meet the target."""
-  if not runs:
-    return ""
   f = lambda v: "n/a" if v is None else f"{v:.3f}"
   t = CREATOR_TARGET
   lines = [f"Creator at the last step (d: mean over the last {D_WINDOW} steps; target: λ on the"

@@ -208,6 +208,8 @@ def test_the_creator_table_reads_d_from_the_last_steps_and_counts_the_target(tmp
   assert "| sf_ccc | 0 | 1.000 / 0.925 | 0.700 | 0.450 | 0.710 | yes |" in table
   assert "- sf_ccc: target met in 1 of 3 seeds" in table
   assert sweep.creator_row(dict(steps=1000, creator=None), str(tmp_path)) is None
+  with pytest.raises(SystemExit, match="metrics.jsonl: missing"):
+    sweep.creator_row(res, str(tmp_path))
   (tmp_path / "sf_ccc-seed0" / "metrics.jsonl").write_text('{"kind": "train"\n')
   with pytest.raises(SystemExit, match="sf_ccc-seed0/metrics.jsonl line 1: not JSON"):
     sweep.creator_row(dict(steps=1000, creator=dict(keep_landmark=0.7, keep_other=0.4,

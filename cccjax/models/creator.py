@@ -133,16 +133,15 @@ class CreatorModule(nn.Module):
     # showed. W3 starts at variance 1/(H·D), so λ starts near 0.5 on 2048-d features.
     paper = self.lambda_logit == "paper"
     d = self.feat_dim + (ANGLE_FEAT_DIM if paper else 0)  # the init's scale: EnvDrop's tiled size
+    init = nn.initializers.normal((1.0 / (c.hidden * max(d, 1))) ** 0.5)
     self.w3 = Dense(self.feat_dim + (ANGLE_DIM if paper else 0),
-                    angles_out=(self.feat_dim,) if paper else (), use_bias=False,
-                    kernel_init=nn.initializers.normal((1.0 / (c.hidden * max(d, 1))) ** 0.5))
-    if self.lambda_logit != "paper":
+                    angles_out=(self.feat_dim,) if paper else (), use_bias=False, kernel_init=init)
+    if not paper:
       self.lam_bias = self.param("lam_bias", nn.initializers.zeros, ())
     if self.lambda_logit == "words":
       # Choice (paper: c "adopts cross-modal co-attention"; Eq. 11 reads one u for all views): a
       # view is kept when it matches a word, as a named landmark matches its noun. Same init as W3.
-      self.w4 = Dense(self.feat_dim, use_bias=False,
-                      kernel_init=nn.initializers.normal((1.0 / (c.hidden * d)) ** 0.5))
+      self.w4 = Dense(self.feat_dim, use_bias=False, kernel_init=init)
 
   def lambda_logits(self, pano: jax.Array, u: jax.Array, ctx: jax.Array | None = None,
                     tok_mask: jax.Array | None = None) -> jax.Array:
