@@ -25,7 +25,7 @@ import numpy as np
 
 from cccjax import losses, metrics, rollout, sim, xla
 from cccjax.constants import LOW_STOP, PAD
-from cccjax.models.follower import LOW_START, LowObs
+from cccjax.models.follower import LOW_START, LowInput
 from cccjax.models.layers import skip_step
 
 
@@ -81,7 +81,7 @@ def search(follower, params, world: sim.World, batch: dict, tokens, tok_mask, wi
     (st, fs, prev), (score, nsteps, hist, vhist, pool, nfin, done) = carry
     if low:
       o = sim.observe_low(world, st)
-      obs, mask = LowObs(o.front, prev), o.action_mask
+      obs, mask = LowInput(o.front, prev), o.action_mask
     else:
       obs = sim.observe(world, st)
       mask = obs.cand_mask

@@ -41,6 +41,7 @@ EOS = 2
 MAX_INSTR_LEN = 80
 
 # R2R protocol.
+SPLITS = ("train", "val_seen", "val_unseen", "test")  # every world's, in this order
 SUCCESS_RADIUS = 3.0  # metres; success is NE < SUCCESS_RADIUS (strict).
 MAX_ACTION_STEPS = 35  # follower step limit (EnvDrop maxAction).
 

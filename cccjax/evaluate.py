@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from cccjax import baselines, losses, metrics, rollout, sim, text_metrics, xla
+from cccjax import losses, metrics, rollout, sim, text_metrics, walkers, xla
 from cccjax.constants import LEVEL_ROW, NUM_HEADINGS, PAD, VIEW_STEP
 from cccjax.data.r2r import Episodes
 from cccjax.data.vocab import Vocab
@@ -70,7 +70,7 @@ def evaluate_follower(run, params, world, episodes: Episodes, batch: int, index=
 def evaluate_baseline(world, episodes: Episodes, agent: str, seed: int) -> dict:
   """A baseline agent (REFERENCE D2) over the whole split in one batch (they are cheap)."""
   b = episodes.take(np.arange(len(episodes)))
-  w = jax.device_get(baselines.run_baseline_jit(world, b, agent, jax.random.key(seed)))
+  w = jax.device_get(walkers.run_baseline_jit(world, b, agent, jax.random.key(seed)))
   per = jax.jit(metrics.navigation_metrics)(world.graphs.dist, b["scan"], w.nodes, w.valid,
                                             b["start"], b["goal"], b["path"], b["path_len"])
   return metrics.summarize(jax.device_get(per))

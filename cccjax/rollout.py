@@ -17,7 +17,7 @@ import jax.numpy as jnp
 
 from cccjax import sim
 from cccjax.constants import LOW_STOP, NUM_VIEWS
-from cccjax.models.follower import LOW_START, Follower, LowObs
+from cccjax.models.follower import LOW_START, Follower, LowInput
 from cccjax.models.layers import argmax, categorical, save_random_bits, skip_step, step_keys
 from cccjax.models.sampler import PathSampler
 
@@ -165,7 +165,7 @@ def _follow(follower, params, world, batch, tokens, tok_mask, key, mode, horizon
     visual = scene_visual(world, st, scene)
     if low:
       o = sim.observe_low(world, st, visual)
-      obs, mask, teacher = LowObs(o.front, prev), o.action_mask, sim.teacher_action_low(world, st)
+      obs, mask, teacher = LowInput(o.front, prev), o.action_mask, sim.teacher_action_low(world, st)
     else:
       obs = sim.observe(world, st, visual)
       mask, teacher = obs.cand_mask, sim.teacher_action(world, st)
@@ -216,7 +216,7 @@ def _follow(follower, params, world, batch, tokens, tok_mask, key, mode, horizon
   action, logp, ent, value, reward, mask, nodes, views, valid = out
   # Bootstrap value for episodes still running at the horizon: one more critic evaluation.
   visual = scene_visual(world, final, scene)
-  obs = (LowObs(sim.observe_low(world, final, visual).front, prev) if low
+  obs = (LowInput(sim.observe_low(world, final, visual).front, prev) if low
          else sim.observe(world, final, visual))
   _, _, last_value = follower.step(params, fs, obs, ctx, ctx_mask,
                                    jax.random.fold_in(key, horizon), train, env_mask)

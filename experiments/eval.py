@@ -36,7 +36,7 @@ import sys
 import jax
 import numpy as np
 
-from cccjax import baselines, beam, evaluate, metrics, sim, train
+from cccjax import beam, evaluate, metrics, sim, train, walkers
 from cccjax.data import dataset as dataset_lib
 from cccjax.data.jsonio import write_json
 from experiments.cli import DEFAULT_CACHE, UsageError, int_at_least, unit_float
@@ -50,7 +50,7 @@ def parse_args(argv):
   p = argparse.ArgumentParser(prog="python -m experiments.eval", description=__doc__,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
   what = p.add_mutually_exclusive_group(required=True)
-  what.add_argument("--agent", choices=baselines.AGENTS, help="a baseline agent to run")
+  what.add_argument("--agent", choices=walkers.AGENTS, help="a baseline agent to run")
   what.add_argument("--score", metavar="TRAJ.json", help="score an R2R trajectory file")
   what.add_argument("--run", metavar="RUN_DIR", help="evaluate the agents of a training run")
   p.add_argument("--data_dir", help="directory in the R2R layout (with --run: the run's own)")
@@ -93,7 +93,7 @@ def write_metrics(path: str | None, summary: dict, extra=()) -> None:
 def run_agent(ds: dataset_lib.Dataset, split: str, agent: str, seed: int, out: str | None):
   e = ds.splits[split]
   world = sim.make_world(ds.graphs(), None)  # baselines do not look
-  walk = jax.device_get(baselines.run_baseline_jit(
+  walk = jax.device_get(walkers.run_baseline_jit(
       world, e.take(np.arange(len(e))), agent, jax.random.key(seed)))
   if out:
     heading, elevation = evaluate.view_angles(walk.views)

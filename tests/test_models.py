@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from cccjax.constants import ANGLE_DIM, EOS, NUM_LOW_ACTIONS, NUM_VIEWS, PAD, UNK
-from cccjax.models import (LowObs, PanoObs, make_creator, make_discriminator, make_follower,
+from cccjax.models import (LowInput, PanoInput, make_creator, make_discriminator, make_follower,
                            make_speaker, mix, model_config, rebuild_action, record_action)
 from cccjax.models.layers import (LSTM, Dense, Dropout, argmax, LSTMState, SeqEncoder, SoftDotAttention,
                                   categorical, keep_mask, masked_max, masked_softmax, open_uniform,
@@ -47,11 +47,11 @@ def pano_obs(feat_dim, seed=0):
   d = feat_dim + ANGLE_DIM
   cand = rand(seed + 1, (B, K1, d)).at[:, -1].set(0.0)  # STOP slot is all zeros
   cand_mask = jnp.array([[1, 1, 1, 1], [1, 0, 0, 1], [0, 1, 0, 1]], bool)
-  return PanoObs(rand(seed, (B, NUM_VIEWS, d)), cand, cand_mask, rand(seed + 2, (B, ANGLE_DIM)))
+  return PanoInput(rand(seed, (B, NUM_VIEWS, d)), cand, cand_mask, rand(seed + 2, (B, ANGLE_DIM)))
 
 
 def low_obs(feat_dim, seed=0):
-  return LowObs(rand(seed, (B, feat_dim + ANGLE_DIM)), jnp.array([6, 0, 4], jnp.int32))
+  return LowInput(rand(seed, (B, feat_dim + ANGLE_DIM)), jnp.array([6, 0, 4], jnp.int32))
 
 
 def obs_for(kind, feat_dim, seed=0):
@@ -418,7 +418,7 @@ def test_env_mask_replaces_feature_dropout(kind):
                          np.asarray(ref))
   # A zero mask is the same as zeroing the visual dims of every input.
   zero_vis = lambda x: jnp.asarray(np.asarray(x) * (np.arange(x.shape[-1]) >= 5))
-  obs0 = PanoObs(zero_vis(obs.pano), zero_vis(obs.cand), obs.cand_mask, obs.heading_feat)
+  obs0 = PanoInput(zero_vis(obs.pano), zero_vis(obs.cand), obs.cand_mask, obs.heading_feat)
   st0 = st._replace(act_feat=zero_vis(st.act_feat))
   close(step(f, params, st, obs, ctx, cm, k, True, jnp.zeros((B, 5)))[1],
         step(f, params, st0, obs0, ctx, cm)[1])

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cccjax import baselines, sim
+from cccjax import sim, walkers
 
 HALF_FOV = math.radians(40)
 STEP = math.radians(30)
@@ -144,7 +144,7 @@ def test_trace_once_for_mixed_scan_batches(r2r_world, r2r_episodes):
 def test_shortest_agent_is_perfect(r2r_world, r2r_episodes, split):
   e = r2r_episodes(split)
   b = e.take(np.arange(len(e)))
-  w = jax.device_get(baselines.run_baseline_jit(r2r_world, b, "shortest", jax.random.key(0)))
+  w = jax.device_get(walkers.run_baseline_jit(r2r_world, b, "shortest", jax.random.key(0)))
   dist = np.asarray(r2r_world.graphs.dist)
   ne = dist[b["scan"], w.final.node, b["goal"]]
   assert (ne == 0).all() and w.final.stopped.all()
@@ -161,7 +161,7 @@ def test_low_level_teacher_reaches_goals(r2r_world, r2r_episodes):
   e = r2r_episodes("val_unseen")
   b = e.take(np.arange(len(e)))
   policy = lambda c, st, k: (c, sim.teacher_action_low(world, st))
-  w = jax.device_get(jax.jit(lambda st: baselines.walk(
+  w = jax.device_get(jax.jit(lambda st: walkers.walk(
       world, st, policy, (), jax.random.key(0), 80, True))(
           sim.reset(world, b["scan"], b["start"], b["heading"], b["goal"])))
   dist = np.asarray(world.graphs.dist)

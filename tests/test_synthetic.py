@@ -14,17 +14,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cccjax.constants import NUM_VIEWS, SUCCESS_RADIUS
+from cccjax.constants import NUM_VIEWS, SPLITS, SUCCESS_RADIUS
 from cccjax.data.features import open_store
 from cccjax.data.graphs import load_connectivity, load_graphs, with_feature_rows
 from cccjax.data.synthetic import (GENERATOR_VERSION, appearance_codes, ensure_world,
-                                   generate_world, is_complete, make_config, tokenize)
+                                   generate_world, is_complete, tokenize, world_config)
 from cccjax.data.synthetic.__main__ import main as cli_main
 from cccjax.data.synthetic.language import turn_class
 
 REPO = Path(__file__).resolve().parents[1]
 REAL = REPO.parent / "shared" / "data" / "r2r"
-SPLITS = ("train", "val_seen", "val_unseen", "test")
 
 
 @pytest.fixture(scope="module")
@@ -295,20 +294,20 @@ def test_ensure_world_regenerates_when_a_size_changes(tmp_path):
   manifest = json.loads(world_json.read_text())
   manifest["config"]["test_paths"] += 1  # as if the size's settings had changed since
   world_json.write_text(json.dumps(manifest))
-  assert is_complete(path, "tiny", 3) and not is_complete(path, "tiny", 3, make_config("tiny"))
+  assert is_complete(path, "tiny", 3) and not is_complete(path, "tiny", 3, world_config("tiny"))
   assert ensure_world(str(tmp_path), "tiny", 3) == path
-  assert is_complete(path, "tiny", 3, make_config("tiny"))
+  assert is_complete(path, "tiny", 3, world_config("tiny"))
 
 
 def test_a_larger_val_unseen_split_leaves_training_and_test_paths_unchanged():
   """`lowres2` is `lowres` with more val_unseen houses and paths (README, The low-resource
   protocol): the training episodes must be the same, and test the same paths."""
   from cccjax.data.synthetic.world import build_world
-  base, wide = make_config("lowres"), make_config("lowres2")
+  base, wide = world_config("lowres"), world_config("lowres2")
   differ = {f for f in base.__dataclass_fields__ if getattr(base, f) != getattr(wide, f)}
   assert differ == {"name", "val_unseen_houses", "val_unseen_paths"}
-  small = make_config("tiny")
-  bigger = make_config("tiny", overrides=dict(val_unseen_houses=small.val_unseen_houses + 1,
+  small = world_config("tiny")
+  bigger = world_config("tiny", overrides=dict(val_unseen_houses=small.val_unseen_houses + 1,
                                               val_unseen_paths=2 * small.val_unseen_paths))
   episodes = lambda w, split, words: sorted(
       (ep.house, ep.path, ep.heading) + ((tuple(texts),) if words else ())
@@ -327,7 +326,7 @@ def test_unlabeled_houses_add_scans_for_augmentation_and_change_nothing_else(tmp
   from cccjax import config
   from cccjax.data import dataset
   from experiments import run as run_cli
-  base, more = make_config("lowres2"), make_config("lowres3")
+  base, more = world_config("lowres2"), world_config("lowres3")
   differ = {f for f in base.__dataclass_fields__ if getattr(base, f) != getattr(more, f)}
   assert differ == {"name", "unlabeled_houses"}
   plain, extra = str(tmp_path / "plain"), str(tmp_path / "extra")

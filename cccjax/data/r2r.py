@@ -14,12 +14,11 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from cccjax.constants import MAX_INSTR_LEN, PAD
+from cccjax.constants import MAX_INSTR_LEN, PAD, SPLITS
 from cccjax.data.graphs import GraphError, GraphIndex
 from cccjax.data.jsonio import read_json
 from cccjax.data.vocab import Vocab, split_sentence
 
-SPLITS = ("train", "val_seen", "val_unseen", "test")
 
 
 class EpisodeError(ValueError):

@@ -7,15 +7,15 @@ small frozen facades whose methods take `params` first; the Flax modules behind 
 
 from cccjax.models.creator import (Creator, Discriminator, make_creator, make_discriminator, mix,
                                    rebuild_action)
-from cccjax.models.follower import (KINDS as FOLLOWER_KINDS, Follower, FollowerState, LowObs,
-                                    PanoObs, make_follower, record_action)
+from cccjax.models.follower import (KINDS as FOLLOWER_KINDS, Follower, FollowerState, LowInput,
+                                    PanoInput, make_follower, record_action)
 from cccjax.models.layers import LSTMState, ModelConfig, model_config, param_count
 from cccjax.models.sampler import PathSampler, make_sampler
 from cccjax.models.speaker import Decoded, Speaker, make_speaker
 
 __all__ = [
     "Creator", "Decoded", "Discriminator", "FOLLOWER_KINDS", "Follower", "FollowerState", "LSTMState",
-    "LowObs", "ModelConfig", "PanoObs", "PathSampler", "Speaker", "make_creator",
+    "LowInput", "ModelConfig", "PanoInput", "PathSampler", "Speaker", "make_creator",
     "make_discriminator", "make_follower", "make_sampler", "make_speaker", "mix", "model_config",
     "param_count", "rebuild_action", "record_action",
 ]

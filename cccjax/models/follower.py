@@ -35,7 +35,7 @@ NUM_LOW_INPUT_ACTIONS = NUM_LOW_ACTIONS + 2
 KINDS = ("envdrop", "rcm", "sf", "seq2seq")
 
 
-class PanoObs(NamedTuple):
+class PanoInput(NamedTuple):
   """What a panoramic follower reads (any object with these attributes works)."""
   pano: jax.Array  # (B, 36, D) float32, D = F + 4 (visual dims, then the 4 angle values)
   cand: jax.Array  # (B, K+1, D) float32, slot K is STOP (all zeros)
@@ -43,7 +43,7 @@ class PanoObs(NamedTuple):
   heading_feat: jax.Array  # (B, 4) float32 angle feature of the absolute heading/elevation
 
 
-class LowObs(NamedTuple):
+class LowInput(NamedTuple):
   """What the Seq2Seq follower reads."""
   front: jax.Array  # (B, D) float32 current single view
   prev_action: jax.Array  # (B,) int32 in 0..7 (6 actions, START, IGNORE)
@@ -236,11 +236,11 @@ class Follower:
   def low_level(self) -> bool:
     return self.kind == "seq2seq"
 
-  def dummy_obs(self, batch: int = 1, num_cand: int = 2) -> PanoObs | LowObs:
+  def dummy_obs(self, batch: int = 1, num_cand: int = 2) -> PanoInput | LowInput:
     d = self.module.view_dim
     if self.low_level:
-      return LowObs(jnp.zeros((batch, d)), jnp.full((batch,), LOW_START, jnp.int32))
-    return PanoObs(jnp.zeros((batch, NUM_VIEWS, d)), jnp.zeros((batch, num_cand, d)),
+      return LowInput(jnp.zeros((batch, d)), jnp.full((batch,), LOW_START, jnp.int32))
+    return PanoInput(jnp.zeros((batch, NUM_VIEWS, d)), jnp.zeros((batch, num_cand, d)),
                    jnp.ones((batch, num_cand), bool), jnp.zeros((batch, ANGLE_DIM)))
 
   def init(self, rng: jax.Array):

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from cccjax.constants import ANGLE_DIM, NUM_VIEWS
-from cccjax.models.follower import FollowerState, PanoObs, mask_logits, record_action
+from cccjax.models.follower import FollowerState, PanoInput, mask_logits, record_action
 from cccjax.models.layers import (LSTM, Dense, Dropout, FeatureDropout, ModelConfig,
                                   SoftDotAttention, check_view_dim, rngs_for, zero_state)
 
@@ -61,7 +61,7 @@ class PathSampler:
 
   def init(self, rng: jax.Array):
     d = self.view_dim
-    obs = PanoObs(jnp.zeros((1, NUM_VIEWS, d)), jnp.zeros((1, 2, d)), jnp.ones((1, 2), bool),
+    obs = PanoInput(jnp.zeros((1, NUM_VIEWS, d)), jnp.zeros((1, 2, d)), jnp.ones((1, 2), bool),
                   jnp.zeros((1, ANGLE_DIM)))
     return self.module.init(rng, self.start(1), obs, method="step")
 

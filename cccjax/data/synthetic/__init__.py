@@ -48,7 +48,7 @@ Public API: `generate_world(out_dir, size, seed, feature_dim=None, overrides=Non
 `WorldConfig`, `appearance_codes(dim)`, `tokenize`. CLI: `python -m cccjax.data.synthetic --help`.
 """
 
-from cccjax.data.synthetic.config import GENERATOR_VERSION, SIZES, WorldConfig, make_config
+from cccjax.data.synthetic.config import GENERATOR_VERSION, SIZES, WorldConfig, world_config
 from cccjax.data.synthetic.language import build_vocab, tokenize
 from cccjax.data.synthetic.lexicon import LANDMARKS, ROOM_WORDS
 from cccjax.data.synthetic.render import appearance_codes
@@ -56,7 +56,7 @@ from cccjax.data.synthetic.stats import world_stats
 from cccjax.data.synthetic.world import ensure_world, generate_world, is_complete
 
 __all__ = [
-    "GENERATOR_VERSION", "SIZES", "WorldConfig", "make_config", "generate_world", "ensure_world",
+    "GENERATOR_VERSION", "SIZES", "WorldConfig", "world_config", "generate_world", "ensure_world",
     "is_complete", "world_stats", "appearance_codes", "tokenize", "build_vocab", "LANDMARKS",
     "ROOM_WORDS",
 ]

@@ -130,7 +130,7 @@ SIZES["lowres2"] = dataclasses.replace(SIZES["lowres"], name="lowres2", val_unse
 SIZES["lowres3"] = dataclasses.replace(SIZES["lowres2"], name="lowres3", unlabeled_houses=36)
 
 
-def make_config(size: str | WorldConfig, feature_dim: int | None = None,
+def world_config(size: str | WorldConfig, feature_dim: int | None = None,
                 overrides: Mapping[str, Any] | None = None) -> WorldConfig:
   """Resolves a preset name (or a config) plus overrides into a validated config."""
   if isinstance(size, WorldConfig):

@@ -9,9 +9,9 @@ from typing import Any
 
 import numpy as np
 
+from cccjax.constants import SPLITS
 from cccjax.data.synthetic.language import tokenize
 
-SPLITS = ("train", "val_seen", "val_unseen", "test")
 
 
 def _summary(x) -> dict[str, float]:

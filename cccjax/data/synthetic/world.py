@@ -16,13 +16,13 @@ import numpy as np
 from cccjax.data.dataset import UNLABELED_SCANS
 from cccjax.data.features import write_store
 from cccjax.data.synthetic import stats as stats_mod
-from cccjax.data.synthetic.config import GENERATOR_VERSION, WorldConfig, make_config
+from cccjax.constants import SPLITS
+from cccjax.data.synthetic.config import GENERATOR_VERSION, WorldConfig, world_config
 from cccjax.data.synthetic.episodes import Episode, PathPool, check_pools, path_length, sample_split
 from cccjax.data.synthetic.houses import House, build_house
 from cccjax.data.synthetic.language import Describer, Mention, build_vocab
 from cccjax.data.synthetic.render import Rendered, appearance_codes, landmark_views, render_house
 
-SPLITS = ("train", "val_seen", "val_unseen", "test")
 # House groups: (name, config field, scan id prefix). val_seen reuses the train houses; the
 # unlabeled ones hold no split (appended last: the other groups' streams and bytes stay as they were).
 GROUPS = (("train", "train_houses", "syntr"), ("val_unseen", "val_unseen_houses", "synvu"),
@@ -34,7 +34,7 @@ OWN_FILES = ("connectivity", "annotations", "vocab", "features", "landmarks.json
 
 
 @dataclasses.dataclass
-class World:
+class GeneratedWorld:
   cfg: WorldConfig
   seed: int
   houses: dict[str, list[House]]  # group -> houses
@@ -48,7 +48,7 @@ def _check_seed(seed: Any) -> int:
   return int(seed)
 
 
-def build_world(cfg: WorldConfig, seed: int) -> World:
+def build_world(cfg: WorldConfig, seed: int) -> GeneratedWorld:
   """Everything in memory; settings that cannot work fail here, before any file is written."""
   houses: dict[str, list[House]] = {}
   probs = np.asarray(cfg.floor_probs, np.float64)
@@ -102,7 +102,7 @@ def build_world(cfg: WorldConfig, seed: int) -> World:
       texts.append(text)
       mentions.append(ment)
     episodes.append((int(ids[n]), ep, texts, mentions))
-  return World(cfg, seed, houses, rendered, episodes)
+  return GeneratedWorld(cfg, seed, houses, rendered, episodes)
 
 
 # ---- writing ------------------------------------------------------------------------------------
@@ -162,7 +162,7 @@ def _write_json(path: str, obj: Any, **kw) -> None:
     f.write("\n")
 
 
-def write_world(world: World, out_dir: str, size_name: str) -> dict:
+def write_world(world: GeneratedWorld, out_dir: str, size_name: str) -> dict:
   cfg = world.cfg
   groups = world.houses
   all_houses = [h for hs in groups.values() for h in hs]
@@ -266,7 +266,7 @@ def generate_world(out_dir: str, size: str | WorldConfig, seed: int,
   size: a name in SIZES or a WorldConfig; overrides: WorldConfig fields to change.
   Raises ValueError naming the setting for settings that cannot work.
   """
-  cfg = make_config(size, feature_dim, overrides)
+  cfg = world_config(size, feature_dim, overrides)
   seed = _check_seed(seed)
   t0 = time.perf_counter()
   world = build_world(cfg, seed)
@@ -313,7 +313,7 @@ def is_complete(path: str, size: str | None = None, seed: int | None = None,
 
 def ensure_world(cache_dir: str, size: str, seed: int, feature_dim: int | None = None) -> str:
   """The path of a cached world, generating it first if missing or half-written."""
-  cfg = make_config(size, feature_dim)
+  cfg = world_config(size, feature_dim)
   seed = _check_seed(seed)
   path = os.path.join(cache_dir, cache_dir_name(cfg.name, seed, feature_dim))
   if is_complete(path, cfg.name, seed, cfg):

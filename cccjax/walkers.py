@@ -1,4 +1,4 @@
-"""The R2R paper's baseline agents (REFERENCE D2) and a generic jitted walk over a policy.
+"""Walkers: the R2R paper's baseline agents (REFERENCE D2) and a generic jitted walk over policies.
 
 `walk` runs any policy `(carry, state, key) -> (carry, action)` for a fixed horizon with
 `lax.scan`, recording the trajectory the way the R2R evaluator expects: one entry per action
