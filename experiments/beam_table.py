@@ -17,6 +17,7 @@ import json
 import os
 import sys
 
+from cccjax import experiment
 from experiments import eval as eval_cli
 from experiments.cli import DEFAULT_CACHE, UsageError, int_at_least
 
@@ -36,8 +37,8 @@ def parse_args(argv):
 
 
 def rows_of_run(run: str, args) -> list[dict]:
-  cfg, ds, agents, state, _ = eval_cli.restore_run(run, [args.split, "val_seen"], args.checkpoint,
-                                                   cache_dir=args.cache_dir)
+  cfg, ds, agents, state, _ = experiment.restore_run(run, [args.split, "val_seen"],
+                                                     args.checkpoint, cache_dir=args.cache_dir)
   from cccjax import sim
   world = sim.make_world(ds.graphs(), ds.features)
   eps = eval_cli.first(ds.splits[args.split], args.episodes)

@@ -1,15 +1,16 @@
-"""What the command-line programs share: their usage error, checked numeric options, the cache."""
+"""What the command-line programs share: their usage error, checked numeric options, the cache,
+configs from --preset/--scale/--set, and one guarded call of the training library."""
 
 from __future__ import annotations
 
 import argparse
-import os
+import dataclasses
+import json
+import sys
+from typing import Sequence
 
-DEFAULT_CACHE = os.path.join(os.path.expanduser("~"), ".cache", "cccjax")
-
-
-class UsageError(Exception):
-  """Bad command-line input: reported as one line, exit code 2, nothing written."""
+from cccjax.errors import UsageError  # noqa: F401  (the programs import both from here)
+from cccjax.experiment import DEFAULT_CACHE  # noqa: F401
 
 
 def int_at_least(low: int):
@@ -40,3 +41,67 @@ def unit_float(text: str) -> float:
 
 
 unit_float.__name__ = "number in [0, 1]"
+
+
+def list_presets() -> str:
+  from cccjax.config import PRESETS
+  width = max(map(len, PRESETS))
+  return "\n".join(f"{name:<{width}}  {row}" for name, (_, _, row) in PRESETS.items())
+
+
+def parse_overrides(items) -> dict:
+  from cccjax.config import Config
+  # Options of their own (aug_labels: --aug FILE, which also names the file).
+  fixed = ("preset", "follower", "method", "scale", "seed", "steps", "aug_labels")
+  allowed = sorted(f.name for f in dataclasses.fields(Config) if f.name not in fixed)
+  out = {}
+  for item in items:
+    name, sep, value = item.partition("=")
+    if sep and name in fixed:
+      how = ("the preset sets it" if name in ("follower", "method") else
+             "use --aug FILE" if name == "aug_labels" else f"use --{name}")
+      raise UsageError(f"--set {item!r}: not a --set field ({how})")
+    if not sep or name not in allowed:
+      raise UsageError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {allowed}")
+    try:
+      out[name] = json.loads(value)  # numbers and booleans; anything else stays a string
+    except json.JSONDecodeError:
+      out[name] = value
+  return out
+
+
+def build_config(preset: str, scale: str, seed: int = 0, steps: int | None = None,
+                 sets: Sequence[str] = ()):
+  """config.make_config from command-line values; `sets`: FIELD=VALUE items (--set)."""
+  from cccjax import config as config_lib
+  if preset not in config_lib.PRESETS:
+    raise UsageError(f"unknown preset {preset!r}; valid presets:\n{list_presets()}")
+  try:
+    return config_lib.make_config(preset, scale, seed=seed, steps=steps, **parse_overrides(sets))
+  except config_lib.ConfigError as e:  # a field of the wrong type, out of range or no choice
+    typed = dict(item.partition("=")[::2] for item in sets)  # the value as it was typed
+    given = f"--{e.field} {e.value}" if e.field not in typed else f"--set {e.field}={typed[e.field]}"
+    raise UsageError(f"{given}: expected {e.expected}") from None
+
+
+def input_errors() -> tuple[type[Exception], ...]:
+  """Errors of bad input (flags, files, records): each program reports one line and exits 2."""
+  from cccjax.data.features import FeatureStoreError
+  from cccjax.data.graphs import GraphError
+  from cccjax.data.r2r import EpisodeError
+  return (UsageError, FileNotFoundError, GraphError, EpisodeError, FeatureStoreError)
+
+
+def train_guarded(cfg, data: dict, workdir: str | None, **options) -> int:
+  """experiment.train_and_evaluate as a program's exit code: 0 done, 2 bad input (one line on
+  stderr), 3 a non-finite loss (the last good checkpoint named)."""
+  from cccjax import experiment
+  try:
+    experiment.train_and_evaluate(cfg, data, workdir, **options)
+  except input_errors() as err:
+    print(f"error: {err}", file=sys.stderr)
+    return 2
+  except FloatingPointError as err:
+    print(f"error: {err}", file=sys.stderr)
+    return 3
+  return 0

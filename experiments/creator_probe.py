@@ -21,7 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from cccjax import xla
-from experiments.eval import DEFAULT_CACHE, UsageError, restore_run
+from experiments.cli import DEFAULT_CACHE, UsageError
 
 BATCH_STREAM = 7  # batch draws of their own, apart from the training streams 0 and 1
 
@@ -88,10 +88,11 @@ def make_pushes(cfg, agents, world, route_len: int, batch_size: int):
 def probe(run: str, batches: int = 4, which: str = "latest", cache_dir: str = DEFAULT_CACHE
           ) -> dict:
   from cccjax import evaluate, rollout, sim
-  from experiments.run import batch_indices, unlabeled_paths
+  from cccjax import experiment
+  from cccjax.experiment import batch_indices, unlabeled_paths
   if batches < 1:
     raise UsageError(f"--batches {batches}: expected at least 1")
-  cfg, ds, agents, state, root = restore_run(run, [], which, cache_dir=cache_dir)
+  cfg, ds, agents, state, root = experiment.restore_run(run, [], which, cache_dir=cache_dir)
   world = sim.make_world(ds.graphs(), ds.features)
   eps = ds.splits["train"]
   unlabeled = unlabeled_paths(cfg, ds)  # the run's

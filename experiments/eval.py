@@ -36,7 +36,7 @@ import sys
 import jax
 import numpy as np
 
-from cccjax import beam, evaluate, metrics, sim, train, walkers
+from cccjax import beam, evaluate, experiment, metrics, sim, train, walkers
 from cccjax.data import dataset as dataset_lib
 from cccjax.data.jsonio import write_json
 from experiments.cli import DEFAULT_CACHE, UsageError, int_at_least, unit_float
@@ -100,38 +100,6 @@ def run_agent(ds: dataset_lib.Dataset, split: str, agent: str, seed: int, out: s
     metrics.write_trajectories(out, e.instr_ids, metrics.trajectories_from_rollout(
         ds.index, e.scan, walk.nodes, walk.valid, heading, elevation))
   return metrics.summarize(per_episode_metrics(ds, split, walk.nodes, walk.valid))
-
-
-def restore_run(run: str, splits, which: str = "best", data_dir: str | None = None,
-                features: str | None = None, cache_dir: str = DEFAULT_CACHE):
-  """(cfg, ds, agents, state, root) rebuilt from a run directory alone: its config.json and
-  the `which` checkpoint ("best" falls back to "latest" when no best was saved)."""
-  from cccjax import checkpoint, config as config_lib
-  path = os.path.join(run, "config.json")
-  if not os.path.exists(path):
-    raise UsageError(f"--run {run}: not a run directory (no config.json)")
-  with open(path) as f:
-    record = json.load(f)
-  cfg = config_lib.Config.from_json(record["config"])
-  root = data_dir or record["data"]["root"]
-  features = features or record["data"]["features"]
-  ds = dataset_lib.load_dataset(root, splits=list(dict.fromkeys(["train", *splits])),
-                                features=features, cache_dir=cache_dir)
-  if ds.feature_dim != record["feature_dim"]:
-    raise UsageError(f"features of dimension {ds.feature_dim}, but the run was trained with"
-                     f" {record['feature_dim']} (--features {features})")
-  agents = train.make_agents(cfg, len(ds.vocab), ds.feature_dim)
-  like = train.state_template(cfg, agents)  # shapes only: the checkpoint holds the values
-  state = None
-  for name in ((which, "latest") if which == "best" else ("latest",)):
-    d = os.path.join(run, "ckpt_best" if name == "best" else "ckpt")
-    if os.path.isdir(d):
-      state = checkpoint.Checkpoints(d).restore(like)
-    if state is not None:
-      break
-  if state is None:
-    raise UsageError(f"--run {run}: no restorable checkpoint")
-  return cfg, ds, agents, state, root
 
 
 ALPHAS = tuple(round(a / 10, 1) for a in range(11))  # the grid α is chosen on
@@ -242,8 +210,8 @@ def label_paths(args) -> None:
   from cccjax.data import r2r
   if not args.out:
     raise UsageError("--label-paths needs --out FILE")
-  cfg, ds, agents, state, _ = restore_run(args.run, [], args.checkpoint, args.data_dir,
-                                          args.features, args.cache_dir)
+  cfg, ds, agents, state, _ = experiment.restore_run(args.run, [], args.checkpoint,
+                                                     args.data_dir, args.features, args.cache_dir)
   world = sim.make_world(ds.graphs(), ds.features)
   paths = r2r.sample_paths(ds.arrays, ds.index, ds.augmentation_scans(), args.label_paths,
                            seed=args.seed, min_edges=cfg.path_min_edges,
@@ -271,8 +239,8 @@ def evaluate_run(args) -> dict | None:
   """Rebuilds the agents of a run directory and evaluates them on one split."""
   splits = [args.split] + (["val_seen"] if args.decode == "pragmatic" and args.alpha is None
                            else [])
-  cfg, ds, agents, state, root = restore_run(args.run, splits, args.checkpoint,
-                                             args.data_dir, args.features, args.cache_dir)
+  cfg, ds, agents, state, root = experiment.restore_run(args.run, splits, args.checkpoint,
+                                                        args.data_dir, args.features, args.cache_dir)
   world = sim.make_world(ds.graphs(), ds.features)
   eps = first(ds.splits[args.split], args.episodes)
   summary, trajs, walk_trajs = decode_follower(args, cfg, ds, agents, state, world, eps)

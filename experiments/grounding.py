@@ -16,10 +16,11 @@ import json
 import os
 import sys
 
-from experiments import run as run_cli
+from experiments.cli import DEFAULT_CACHE, build_config, input_errors, train_guarded
 
-VARIANTS = (("normal", []), ("vision zeroed", ["--features", "none"]),
-            ("unrelated instruction", ["--set", "instructions=unrelated"]))
+# (name, feature store, --set items)
+VARIANTS = (("normal", "auto", []), ("vision zeroed", "none", []),
+            ("unrelated instruction", "auto", ["instructions=unrelated"]))
 
 
 def main(argv=None) -> int:
@@ -31,19 +32,23 @@ def main(argv=None) -> int:
   p.add_argument("--steps", type=int, default=4000)
   p.add_argument("--seed", type=int, default=0)
   p.add_argument("--out", default=os.path.join("runs", "grounding"))
-  p.add_argument("--cache_dir", default=run_cli.DEFAULT_CACHE)
+  p.add_argument("--cache_dir", default=DEFAULT_CACHE)
   p.add_argument("--margin", type=float, default=0.05, help="required SR margin")
   args = p.parse_args(argv)
   rows = []
-  for name, extra in VARIANTS:
+  for name, features, sets in VARIANTS:
     workdir = os.path.join(args.out, name.replace(" ", "_"))
     path = os.path.join(workdir, "results.json")
     if not os.path.exists(path):
-      argv = ["--preset", args.preset, "--scale", args.scale, "--seed", str(args.seed),
-              "--workdir", workdir, "--cache_dir", args.cache_dir, "--no-progress", *extra]
-      if args.steps:
-        argv += ["--steps", str(args.steps)]
-      rc = run_cli.main(argv)
+      from cccjax import experiment
+      try:
+        cfg = build_config(args.preset, args.scale, args.seed, args.steps or None, sets)
+        data = experiment.resolve_data("synthetic", None, features, 0, cfg.s.world,
+                                       args.cache_dir)
+      except input_errors() as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+      rc = train_guarded(cfg, data, workdir, cache_dir=args.cache_dir, progress=False)
       if rc:
         return rc
     with open(path) as f:

@@ -19,8 +19,8 @@ import sys
 
 import numpy as np
 
-from experiments import run as run_cli
-from experiments.cli import UsageError, int_at_least
+from experiments.cli import (DEFAULT_CACHE, UsageError, build_config, input_errors, int_at_least,
+                             parse_overrides, train_guarded)
 
 FOLLOWER = ("sr", "spl", "ne", "osr", "tl", "ndtw")
 SPEAKER = ("bleu1", "bleu4", "cider", "meteor", "rouge_l")
@@ -56,7 +56,7 @@ def parse_args(argv):
   p.add_argument("--data_dir")
   p.add_argument("--features", default="auto",
                  help="feature store path, 'none' (angle features only) or 'auto', as in run")
-  p.add_argument("--cache_dir", default=run_cli.DEFAULT_CACHE)
+  p.add_argument("--cache_dir", default=DEFAULT_CACHE)
   return p.parse_args(argv)
 
 
@@ -98,12 +98,13 @@ def foreign_run(workdir: str, preset: str, seed: int, args) -> str | None:
   """Why the run directory `workdir` holds another sweep's run (protocol, steps or code
   version), or None when it is this sweep's (or empty)."""
   import cccjax
+  from cccjax import rundir
   if not os.path.exists(os.path.join(workdir, "config.json")):
     return None
   record = _record_of(workdir)
   cfg, ver = record["config"], record["versions"]
   want = dict(preset=preset, seed=seed, scale=args.scale, steps=args.steps,
-              **run_cli._parse_overrides(sets_of(args.set, preset)))
+              **parse_overrides(sets_of(args.set, preset)))
   from cccjax import config as config_lib
   # Every setting, defaults included: a run from before a default changed is not this sweep's.
   ours = config_lib.make_config(**want).to_json()
@@ -115,9 +116,9 @@ def foreign_run(workdir: str, preset: str, seed: int, args) -> str | None:
     schedule = config_lib.make_config(preset, args.scale, steps=args.steps).schedule
     if record["schedule"] != schedule:
       return f"schedule {record['schedule']} (this sweep: {schedule})"
-  if (ver.get("cccjax"), ver.get("format")) != (cccjax.__version__, run_cli.FORMAT_VERSION):
+  if (ver.get("cccjax"), ver.get("format")) != (cccjax.__version__, rundir.FORMAT_VERSION):
     return (f"cccjax {ver.get('cccjax')} format {ver.get('format')} (this code:"
-            f" {cccjax.__version__} format {run_cli.FORMAT_VERSION})")
+            f" {cccjax.__version__} format {rundir.FORMAT_VERSION})")
   return None
 
 
@@ -129,16 +130,15 @@ def train_one(args, preset: str, seed: int, workdir: str) -> dict:
           " was overwritten (use another --out)", file=sys.stderr)
     raise SystemExit(2)
   if not os.path.exists(path):
-    argv = ["--preset", preset, "--seed", str(seed), "--scale", args.scale, "--workdir", workdir,
-            "--data", args.data, "--features", args.features, "--cache_dir", args.cache_dir,
-            "--no-progress"]
-    if args.steps:
-      argv += ["--steps", str(args.steps)]
-    if sets := sets_of(args.set, preset):
-      argv += ["--set", *sets]
-    if args.data_dir:
-      argv += ["--data_dir", args.data_dir]
-    rc = run_cli.main(argv)
+    from cccjax import experiment
+    try:
+      cfg = build_config(preset, args.scale, seed, args.steps, sets_of(args.set, preset))
+      data = experiment.resolve_data(args.data, args.data_dir, args.features, 0, cfg.s.world,
+                                     args.cache_dir)
+    except input_errors() as err:
+      print(f"error: {err}", file=sys.stderr)
+      raise SystemExit(2) from None
+    rc = train_guarded(cfg, data, workdir, cache_dir=args.cache_dir, progress=False)
     if rc != 0:
       raise SystemExit(rc)
   with open(path) as f:
@@ -284,10 +284,8 @@ def check_configs(args, presets) -> str | None:
   if len(args.baseline) > 1 and len(set(followers)) < len(followers):
     return f"--baseline {' '.join(args.baseline)}: two baselines of one follower"
   for preset in presets:
-    ns = argparse.Namespace(preset=preset, scale=args.scale, seed=0, steps=args.steps,
-                            set=sets_of(args.set, preset))
     try:
-      run_cli.build_config(ns)
+      build_config(preset, args.scale, 0, args.steps, sets_of(args.set, preset))
     except (UsageError, KeyError) as e:  # KeyError: a scale that does not exist
       return str(e.args[0])
   return None

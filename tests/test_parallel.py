@@ -269,14 +269,14 @@ def test_run_refuses_a_batch_that_does_not_divide(tiny_world_dir, tmp_path):
 
 
 def test_only_the_writer_touches_metrics(tmp_path):
-  from experiments import run as run_cli
+  from cccjax import rundir
   path = tmp_path / "metrics.jsonl"
   path.write_text(json.dumps(dict(step=1, kind="train", loss=1.0)) + "\n")
-  other = run_cli.MetricsLog(str(path), keep_until=0, writer=False)
+  other = rundir.MetricsLog(str(path), keep_until=0, writer=False)
   other.write(dict(step=2, kind="train", loss=2.0))
   assert other.rows == [dict(step=2, kind="train", loss=2.0)]
   assert path.read_text().count("\n") == 1  # untouched: the log it would have truncated
-  writer = run_cli.MetricsLog(str(path), keep_until=0)
+  writer = rundir.MetricsLog(str(path), keep_until=0)
   assert writer.rows == [] and path.read_text() == ""
 
 

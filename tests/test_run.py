@@ -14,6 +14,8 @@ import time
 import numpy as np
 import pytest
 
+from cccjax import rundir
+from cccjax.errors import UsageError
 from experiments import eval as eval_cli
 from experiments import run as run_cli
 from experiments import sweep as sweep_cli
@@ -43,7 +45,7 @@ def _holder(workdir, proc, timeout=600):
   """The lock file's holder once `proc` holds `workdir`."""
   deadline = time.time() + timeout
   while time.time() < deadline and proc.poll() is None:
-    holder = run_cli.read_lock_holder(str(workdir / run_cli.LOCK_FILE))
+    holder = rundir.read_lock_holder(str(workdir / rundir.LOCK_FILE))
     if holder and holder["pid"] == proc.pid:
       return holder
     time.sleep(0.05)
@@ -141,7 +143,7 @@ def test_resume_after_sigkill_is_bitwise_identical(uninterrupted, tiny_world_dir
   proc.send_signal(signal.SIGKILL)
   proc.wait()
   # The killed run's lock file stays behind, naming it; the kernel released the lock itself.
-  assert run_cli.read_lock_holder(str(workdir / run_cli.LOCK_FILE))["pid"] == proc.pid
+  assert rundir.read_lock_holder(str(workdir / rundir.LOCK_FILE))["pid"] == proc.pid
   steps_at_kill = sorted(int(p.name) for p in ckpt.iterdir() if p.name.isdigit())
   assert steps_at_kill and steps_at_kill[-1] < STEPS
   out = _run(_cmd(workdir, tiny_world_dir, base / "cache"))
@@ -480,15 +482,15 @@ def test_a_run_directory_with_another_schedule_is_refused(tmp_path):
   recorded, and a directory whose recorded schedule differs is not resumed with another one."""
   rec = lambda steps: dict(config={"preset": "sf_ccc"}, data={}, feature_dim=64,
                            schedule=dict(steps=steps, pretrain_steps=steps // 3),
-                           versions=dict(format=run_cli.FORMAT_VERSION, cccjax="0.1.0"))
+                           versions=dict(format=rundir.FORMAT_VERSION, cccjax="0.1.0"))
   (tmp_path / "config.json").write_text(json.dumps(rec(1200)))
-  assert run_cli.check_run_dir(str(tmp_path), rec(1200))  # the same schedule: resumed
-  with pytest.raises(run_cli.UsageError, match="a run with a different schedule"):
-    run_cli.check_run_dir(str(tmp_path), rec(540))
+  assert rundir.check_run_dir(str(tmp_path), rec(1200))  # the same schedule: resumed
+  with pytest.raises(UsageError, match="a run with a different schedule"):
+    rundir.check_run_dir(str(tmp_path), rec(540))
   old = rec(1200)
   del old["schedule"]  # written before schedules were recorded: compared as before
   (tmp_path / "config.json").write_text(json.dumps(old))
-  assert run_cli.check_run_dir(str(tmp_path), rec(540))
+  assert rundir.check_run_dir(str(tmp_path), rec(540))
 
 
 def test_the_pretraining_is_the_scales_or_a_third_of_a_shortened_run():

@@ -109,9 +109,9 @@ def _record(preset, scale, schedule=None, **settings):
   """A config.json of this code's run of `preset` at `scale` with `settings` (every field)."""
   import cccjax
   from cccjax import config as config_lib
-  from experiments import run
+  from cccjax import rundir
   record = dict(config=config_lib.make_config(preset, scale, seed=0, **settings).to_json(),
-                versions=dict(cccjax=cccjax.__version__, format=run.FORMAT_VERSION))
+                versions=dict(cccjax=cccjax.__version__, format=rundir.FORMAT_VERSION))
   if schedule:
     record["schedule"] = schedule
   return json.dumps(record)

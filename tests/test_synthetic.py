@@ -325,7 +325,7 @@ def test_unlabeled_houses_add_scans_for_augmentation_and_change_nothing_else(tmp
   augmentation (run.unlabeled_paths) samples paths there as well as in the train scans."""
   from cccjax import config
   from cccjax.data import dataset
-  from experiments import run as run_cli
+  from cccjax import experiment
   base, more = world_config("lowres2"), world_config("lowres3")
   differ = {f for f in base.__dataclass_fields__ if getattr(base, f) != getattr(more, f)}
   assert differ == {"name", "unlabeled_houses"}
@@ -348,7 +348,7 @@ def test_unlabeled_houses_add_scans_for_augmentation_and_change_nothing_else(tmp
                                          for s in e.scan}
   assert ds.augmentation_scans() == sorted(ds.split_scans("train") + ["synun00", "synun01"])
   cfg = config.make_config("sf_bt", "smoke")
-  drawn = {ds.index.scans[s] for s in run_cli.unlabeled_paths(cfg, ds).scan}
+  drawn = {ds.index.scans[s] for s in experiment.unlabeled_paths(cfg, ds).scan}
   assert drawn == set(ds.augmentation_scans())
   ds = dataset.load_dataset(plain, features="none")
   assert ds.unlabeled_scans == () and ds.augmentation_scans() == ds.split_scans("train")

@@ -16,6 +16,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from cccjax.constants import SPLITS
 from cccjax.data import features as feature_store
 from cccjax.data import graphs, r2r, vocab
 
@@ -82,7 +83,7 @@ def resolve_features(root: str, features: str | None) -> str | None:
   return features
 
 
-def load_dataset(root: str, splits: Sequence[str] = r2r.SPLITS, features: str | None = "auto",
+def load_dataset(root: str, splits: Sequence[str] = SPLITS, features: str | None = "auto",
                  cache_dir: str | None = None, vocab_file: str = "train_vocab.txt",
                  quiet_truncation: bool = True, tfds_dir: str | None = None) -> Dataset:
   """Graphs (cached), vocabulary, episodes of `splits` and the feature store of a data directory.

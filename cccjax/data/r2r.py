@@ -14,7 +14,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from cccjax.constants import MAX_INSTR_LEN, PAD, SPLITS
+from cccjax.constants import MAX_INSTR_LEN, PAD
 from cccjax.data.graphs import GraphError, GraphIndex
 from cccjax.data.jsonio import read_json
 from cccjax.data.vocab import Vocab, split_sentence

@@ -15,13 +15,14 @@ from typing import Sequence
 import numpy as np
 import tensorflow_datasets as tfds
 
+from cccjax.constants import SPLITS
 from cccjax.data import r2r
 from cccjax.data.graphs import GraphIndex
 from cccjax.data.vocab import Vocab
 
 
 def available_splits(source_dir: str) -> tuple[str, ...]:
-  return tuple(s for s in r2r.SPLITS
+  return tuple(s for s in SPLITS
                if os.path.exists(os.path.join(source_dir, "annotations", f"R2R_{s}.json")))
 
 

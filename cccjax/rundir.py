@@ -1,0 +1,223 @@
+"""A run directory: its record (config.json), its lock, its metrics log.
+
+A directory holds one run: config.json (what the run is: config, data, feature size, schedule,
+versions, device), metrics.jsonl (and TensorBoard scalars), checkpoints, plots, results. Started
+again on the same directory, a run resumes; a directory of another run is refused, never written.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import math
+import os
+import platform
+import socket
+import time
+
+import numpy as np
+
+from cccjax.errors import UsageError
+
+FORMAT_VERSION = 2  # 2: packed checkpoints (cccjax/checkpoint.py; format 1 ones still restore)
+LOCK_FILE = "run.lock"
+
+
+def versions() -> dict:
+  import flax
+  import jax
+  import optax
+  import orbax.checkpoint
+  import cccjax
+  return dict(cccjax=cccjax.__version__, format=FORMAT_VERSION, jax=jax.__version__,
+              jaxlib=jax.lib.__version__, flax=flax.__version__, optax=optax.__version__,
+              orbax=orbax.checkpoint.__version__, numpy=np.__version__,
+              python=platform.python_version())
+
+
+def device_info() -> dict:
+  import jax
+  from cccjax import hostmem, xla
+  d = jax.devices()[0]
+  return dict(platform=d.platform, kind=d.device_kind, count=jax.device_count(),
+              processes=jax.process_count(),
+              cpu=platform.processor() or platform.machine(), cores=os.cpu_count(),
+              xla_flags=os.environ.get("XLA_FLAGS", ""),
+              compiler_options=xla.compiler_options(), huge_pages=hostmem.huge_pages_on())
+
+
+def refuse_foreign_dir(workdir: str) -> None:
+  """A file, or a directory that holds something other than a run, is never written to."""
+  if os.path.exists(workdir) and not os.path.isdir(workdir):
+    raise UsageError(f"--workdir {workdir}: a file, not a directory")
+  if os.path.isdir(workdir) and not os.path.exists(os.path.join(workdir, "config.json")) and \
+      set(os.listdir(workdir)) - {LOCK_FILE}:
+    raise UsageError(f"--workdir {workdir}: not empty and not a run directory (no config.json)")
+
+
+def check_run_dir(workdir: str, record: dict) -> bool:
+  """True when resuming. A directory from another preset, scale, seed, data or version is refused."""
+  refuse_foreign_dir(workdir)
+  path = os.path.join(workdir, "config.json")
+  if not os.path.exists(path):
+    return False
+  with open(path) as f:
+    old = json.load(f)
+  # Records written before the schedule was recorded have none: not compared.
+  keys = ("config", "data", "feature_dim") + (("schedule",) if "schedule" in old else ())
+  for key in keys:
+    if old.get(key) != record[key]:
+      raise UsageError(f"--workdir {workdir}: a run with a different {key} "
+                       f"({json.dumps(old.get(key))[:200]} vs {json.dumps(record[key])[:200]});"
+                       " use another --workdir")
+  if old["versions"]["format"] != record["versions"]["format"] or \
+      old["versions"]["cccjax"] != record["versions"]["cccjax"]:
+    raise UsageError(f"--workdir {workdir}: written by cccjax {old['versions']['cccjax']}"
+                     f" (format {old['versions']['format']}); this is {record['versions']['cccjax']}")
+  return True
+
+
+class RunLock:
+  """An exclusive OS lock on a run directory, held while the run lives. The kernel drops it when
+  the process ends, SIGKILL included, so no lock is ever left stale. The file names the holder."""
+
+  def __init__(self, workdir: str):
+    os.makedirs(workdir, exist_ok=True)
+    self.path = os.path.join(workdir, LOCK_FILE)
+    self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+      fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+      holder = read_lock_holder(self.path) or {}
+      os.close(self.fd)
+      raise UsageError(f"--workdir {workdir}: in use by a live run (pid {holder.get('pid', '?')} on"
+                       f" host {holder.get('host', '?')}); wait for it to end or use another"
+                       " --workdir") from None
+    self.holder = dict(pid=os.getpid(), host=socket.gethostname(), run_id=os.urandom(8).hex())
+    os.ftruncate(self.fd, 0)
+    os.pwrite(self.fd, json.dumps(self.holder).encode(), 0)
+    os.fsync(self.fd)
+
+  def close(self) -> None:
+    os.close(self.fd)  # releases the lock
+
+
+def read_lock_holder(path: str) -> dict | None:
+  try:
+    with open(path) as f:
+      return json.load(f)
+  except (OSError, json.JSONDecodeError):  # none yet, or the holder is still writing it
+    return None
+
+
+def hold_run_dir(workdir: str) -> RunLock | None:
+  """Process 0 locks the run directory; every other process of the run takes its outcome and,
+  where it sees the same directory (a shared filesystem), checks that process 0's run holds it."""
+  import jax
+  from cccjax import parallel
+  lock, refusal = None, ""
+  if parallel.is_primary():
+    try:
+      lock = RunLock(workdir)
+    except UsageError as err:
+      refusal = str(err)
+  if jax.process_count() == 1:
+    if refusal:
+      raise UsageError(refusal)
+    return lock
+  run_id = bytes.fromhex(lock.holder["run_id"]) if lock else bytes(8)
+  run_id = parallel.broadcast(np.frombuffer(run_id, np.int32)).astype(np.int32).tobytes().hex()
+  if run_id == bytes(8).hex():
+    raise UsageError(refusal or f"--workdir {workdir}: process 0 could not lock the run directory")
+  if lock is None:
+    holder = read_lock_holder(os.path.join(workdir, LOCK_FILE))
+    if holder is not None and holder.get("run_id") != run_id:
+      raise UsageError(f"--workdir {workdir}: held by another run (pid {holder.get('pid')} on host"
+                       f" {holder.get('host')}), not by this run's process 0")
+  return lock
+
+
+def scalars(row: dict, prefix: str = "") -> dict[str, float]:
+  """A metrics row's numbers by TensorBoard tag: train/<term> for a training row, <split>/<metric>
+  (and aps/<value>) for an evaluation."""
+  if not prefix:
+    prefix = "train/" if row.get("kind") == "train" else ""
+  out = {}
+  for k, v in row.items():
+    if k in ("step", "kind"):
+      continue
+    if isinstance(v, dict):
+      out.update(scalars(v, f"{prefix}{k}/"))
+    elif isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v):
+      out[prefix + k] = float(v)
+  return out
+
+
+class ScalarBoard:
+  """A TensorBoard event file of scalars, each event on disk when `write` returns (tensorboardX's
+  SummaryWriter queues events for a thread, and its flush does not wait for them: a killed run
+  would lose them). purge_step: a resumed run's first step; TensorBoard hides what an earlier
+  writer logged from there on, as the run redoes it."""
+
+  def __init__(self, logdir: str, purge_step: int | None = None):
+    from tensorboardX.event_file_writer import EventsWriter
+    from tensorboardX.proto.event_pb2 import Event, SessionLog
+    from tensorboardX.proto.summary_pb2 import Summary
+    from tensorboardX.summary import scalar
+    os.makedirs(logdir, exist_ok=True)
+    self._event, self._summary, self._scalar = Event, Summary, scalar
+    self._file = EventsWriter(os.path.join(logdir, "events"), f".{os.getpid()}")
+    if purge_step is not None:
+      self._file.write_event(Event(step=purge_step, wall_time=time.time(),
+                                   session_log=SessionLog(status=SessionLog.START)))
+    self._file.flush()
+
+  def write(self, step: int, values: dict[str, float]) -> None:
+    summary = self._summary(value=[v for tag, x in values.items()
+                                   for v in self._scalar(tag, x).value])
+    self._file.write_event(self._event(step=step, wall_time=time.time(), summary=summary))
+    self._file.flush()
+
+  def close(self) -> None:
+    self._file.close()
+
+
+class MetricsLog:
+  """metrics.jsonl, and its numbers as TensorBoard scalars in `tensorboard_dir`; on resume,
+  entries after the restored step are dropped (they are redone; TensorBoard hides the old ones
+  from that step on). With `writer=False` (every process but 0) it reads and writes nothing."""
+
+  def __init__(self, path: str, keep_until: int, writer: bool = True,
+               tensorboard_dir: str | None = None):
+    self.path, self.writer, self.board = path, writer, None
+    if writer and tensorboard_dir:
+      self.board = ScalarBoard(tensorboard_dir, purge_step=keep_until + 1 if keep_until else None)
+    rows = []
+    if writer and os.path.exists(path):
+      with open(path) as f:
+        for line in f:
+          try:
+            row = json.loads(line)
+          except json.JSONDecodeError:
+            break  # a line cut by a kill
+          if row["step"] <= keep_until:
+            rows.append(row)
+    self.rows = rows
+    if writer:
+      with open(path, "w") as f:
+        f.writelines(json.dumps(r, sort_keys=True) + "\n" for r in rows)
+
+  def write(self, row: dict) -> None:
+    self.rows.append(row)
+    if not self.writer:
+      return
+    with open(self.path, "a") as f:
+      f.write(json.dumps(row, sort_keys=True) + "\n")
+      f.flush()
+      os.fsync(f.fileno())
+    if self.board is not None:
+      self.board.write(row["step"], scalars(row))
+
+  def close(self) -> None:
+    if self.board is not None:
+      self.board.close()
