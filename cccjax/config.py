@@ -135,7 +135,8 @@ METHODS: dict[str, Method] = {
 
 @dataclasses.dataclass(frozen=True)
 class Scale:
-  """Sizes that change with the compute budget (model sizes live in `models.model_config`)."""
+  """Everything that changes with the compute budget: the world, the schedule, batches, horizons
+and the agents' sizes (`model`: models.ModelConfig fields; `models.model_config` reads them)."""
   world: str  # synthetic world size used by default at this scale
   batch: int
   unlabeled_batch: int
@@ -147,24 +148,33 @@ class Scale:
   eval_every: int
   eval_batch: int
   lr: float  # learning rate of every agent at this scale (reference: 1e-4)
+  model: Mapping[str, Any]  # agent sizes and dropout rates; unset fields: ModelConfig's (paper)
+
+
+_PAPER_MODEL = dict(wemb=256, hidden=512, aemb=64, low_aemb=32, dot_dim=256)
+# Choice: lighter dropout at the cpu scale, where about a thousand steps must suffice (at 0.5 the
+# follower underfitted even the training houses and never learned to use vision).
+_CPU_MODEL = dict(wemb=64, hidden=128, aemb=32, low_aemb=16, dot_dim=64, dropout=0.25,
+                  speaker_dropout=0.3)
 
 
 SCALE_SETTINGS: dict[str, Scale] = {
     "smoke": Scale(world="tiny", batch=4, unlabeled_batch=4, horizon=6, low_teacher_horizon=24,
                    route_len=7, steps=6, pretrain_steps=2, eval_every=3,
-                   eval_batch=16, lr=1e-3),
+                   eval_batch=16, lr=1e-3,
+                   model=dict(wemb=16, hidden=32, aemb=8, low_aemb=8, dot_dim=16)),
     # 700 steps, 400 of them IL/NLL: the main run in under 20 minutes on the slowest 2-core
     # machine measured (README, The main run). `--steps 1200` is the budget of Table 4 and of the
     # earlier records (the same 400 IL/NLL steps, then 800 of the method).
     "cpu": Scale(world="small", batch=32, unlabeled_batch=16, horizon=10, low_teacher_horizon=32,
                  route_len=8, steps=700, pretrain_steps=400, eval_every=200,
-                 eval_batch=128, lr=1e-3),
+                 eval_batch=128, lr=1e-3, model=_CPU_MODEL),
     "paper": Scale(world="large", batch=64, unlabeled_batch=64, horizon=35, low_teacher_horizon=60,
                    route_len=20, steps=80000, pretrain_steps=20000,
-                   eval_every=1000, eval_batch=256, lr=1e-4),
+                   eval_every=1000, eval_batch=256, lr=1e-4, model=_PAPER_MODEL),
 }
-# The low-resource protocol: the cpu scale's sizes on the `lowres` world, 1,200 steps (400 IL/NLL),
-# evaluated every 100.
+# The low-resource protocol: the cpu scale's sizes (models included) on the `lowres` world, 1,200
+# steps (400 IL/NLL), evaluated every 100.
 SCALE_SETTINGS["lowres"] = dataclasses.replace(SCALE_SETTINGS["cpu"], world="lowres", steps=1200,
                                                eval_every=100)
 # `lowres2`: the same on the `lowres2` world, whose val_unseen split (selection) is as large as test.

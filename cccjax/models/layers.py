@@ -1,8 +1,9 @@
 """Building blocks shared by every agent: sizes, one LSTM, one soft-dot attention, a sequence encoder.
 
 All modules are Flax Linen modules used as pure functions (`module.init` / `module.apply`). Arrays
-are batch-major; recurrences run with `nn.scan` (lifted `lax.scan`) so parameters are shared over
-time and one compile serves every sequence length.
+are batch-major; the LSTMs run their steps in a `lax.scan` of their own (`LSTM.scan`, with a step
+that does nothing once every row is done), the route encoders of the creator and discriminator in
+an `nn.scan`: parameters are shared over time and one compile serves every sequence length.
 """
 
 from __future__ import annotations
@@ -39,23 +40,12 @@ class ModelConfig:
     return self.vocab_size - 1
 
 
-_SCALES = {
-    "paper": dict(wemb=256, hidden=512, aemb=64, low_aemb=32, dot_dim=256),
-    # Choice: lighter dropout at the cpu scale, where about a thousand steps must suffice (at 0.5
-    # the follower underfitted even the training houses and never learned to use vision).
-    "cpu": dict(wemb=64, hidden=128, aemb=32, low_aemb=16, dot_dim=64, dropout=0.25,
-                speaker_dropout=0.3),
-    "smoke": dict(wemb=16, hidden=32, aemb=8, low_aemb=8, dot_dim=16),
-}
-# The low-resource protocols change the data, not the models.
-_SCALES["lowres"] = _SCALES["lowres2"] = _SCALES["lowres3"] = _SCALES["cpu"]
-
-
 def model_config(scale: str, vocab_size: int, **overrides) -> ModelConfig:
-  """The sizes of one named scale (config.SCALES), with optional overrides."""
-  if scale not in _SCALES:
-    raise ValueError(f"unknown model scale {scale!r}; expected one of {sorted(_SCALES)}")
-  return ModelConfig(vocab_size=vocab_size, **{**_SCALES[scale], **overrides})
+  """The sizes of one named scale (config.SCALE_SETTINGS[scale].model), with optional overrides."""
+  from cccjax.config import SCALE_SETTINGS
+  if scale not in SCALE_SETTINGS:
+    raise ValueError(f"unknown model scale {scale!r}; expected one of {sorted(SCALE_SETTINGS)}")
+  return ModelConfig(vocab_size=vocab_size, **{**SCALE_SETTINGS[scale].model, **overrides})
 
 
 def rngs_for(rng: jax.Array | None, train: bool) -> dict[str, jax.Array]:
