@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import ctypes
 import dataclasses
+import enum
 import functools
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -27,6 +28,37 @@ from cccjax.models import (Creator, Discriminator, Follower, PathSampler, Speake
 
 # The agents a state can hold, in the order their initial keys are folded in.
 AGENTS = ("follower", "speaker", "creator", "discriminator", "sampler")
+
+
+class Key(enum.IntEnum):
+  """The random streams of one loss evaluation: key i is fold_in(step key, i). The values are
+  the stored runs' (renumbering one changes every run's draws)."""
+  ENV_TERMS = 1  # the task and cycle terms (`EnvKey` streams under it)
+  REF_PERM = 10  # which episode's panorama is each one's reference scene
+  CREATOR = 11
+  DISCRIMINATOR = 12
+  ENV_DROPOUT = 20  # BT/APS: the environmental dropout mask
+  AUG_TEACHER = 21  # BT/APS: the follower's teacher forcing on the labelled paths
+  AUG_SAMPLE = 22  # BT/APS with RL: the follower's sampled rollout on them
+  AUG_FILE = 23  # --aug: the follower's teacher forcing on the file's instructions
+  APS_PATHS = 30  # π_APS's paths
+
+
+class EnvKey(enum.IntEnum):
+  """The streams of `env_terms`, folded into its key (Key.ENV_TERMS)."""
+  TEACHER = 0  # the follower's teacher forcing (X, X̂, the unlabeled samples)
+  SPEAKER_ENCODE = 1
+  SPEAKER_DECODE = 2  # the samples' draws and the teacher-forced pass's dropout (the same masks)
+  SAMPLE = 3  # the follower's sampled rollout (RL, Δ^X)
+
+
+class Scores(NamedTuple):
+  """One step's per-episode rewards for the running baselines (`_update_baselines`); None where
+  the method has no such term."""
+  a: jax.Array | None = None  # (E, B) Δ^A: log P(A | X̂) per step, per environment
+  x: jax.Array | None = None  # (E, B) Δ^X: log P(X | Â) per word
+  u: jax.Array | None = None  # (Bu,) Δ^{A'} on the unlabeled paths
+  p: jax.Array | None = None  # (Bu,) APS: the follower's loss on π_APS's paths
 
 
 def agents_of(cfg: Config) -> tuple[str, ...]:
@@ -176,7 +208,8 @@ def speaker_frozen(cfg: Config, method: Method) -> bool:
 
 
 def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
-  """loss(params, world, baselines, labeled, unlabeled, key) -> (scalar, aux)."""
+  """loss(params, world, baselines, labeled, unlabeled, key) -> (scalar, (metrics, Scores)):
+  metrics by term name (weighted into the scalar as below), the rewards for the baselines."""
   fol, spk, cre, dis = agents.follower, agents.speaker, agents.creator, agents.discriminator
   smp = agents.sampler
   s = cfg.s
@@ -189,7 +222,8 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
     factual copy's scene rows are empty). Every model runs once on the folded batch; only the
     cheap per-episode losses are vmapped over the environments (`_by_env`). Returns the terms,
     (E,) each ((E, B) per-episode scores), and with `unl` (unlabeled paths, factual env) the
-    terms of Δ^{A'} on them (scalars, baseline `bl_u`; empty without).
+    terms of Δ^{A'} on them (scalars, baseline `bl_u`; empty without), and the cycle terms'
+    per-episode rewards (`Scores`).
 
     Folded rather than vmapped over E: the rollouts' early exit (a cond in each loop step)
     stays a cond, where under vmap its batched operands made every branch's gradients batched.
@@ -204,12 +238,12 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
     Bu = 0 if unl is None else unl["tokens"].shape[0]
     k = lambda i: jax.random.fold_in(key, i)
     by_env = lambda x: _by_env(x, E)
-    out, out_u = {}, {}
+    out, out_u, scores = {}, {}, {}
     route = rollout.route_of_batch(world, lab, scene)
     routes = [route]
     if cfg.rl or method.cycle_x:
-      ro_s = rollout.follow(fol, params["follower"], world, lab, X, Xm, k(3), "sample", s.horizon,
-                            scene)
+      ro_s = rollout.follow(fol, params["follower"], world, lab, X, Xm, k(EnvKey.SAMPLE), "sample",
+                            s.horizon, scene)
       if cfg.rl:
         out["rl"], rl_metrics = jax.vmap(losses.a2c_loss)(rollout.split_envs(ro_s, E))
         out.update(rl_metrics)
@@ -221,7 +255,8 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
       routes.append(rollout.route_of_batch(world, unl))
     T = max(r.mask.shape[1] for r in routes)
     r = _cat([rollout.pad_route(r, T) for r in routes])
-    mem_all, mm_all = spk.encode(params["speaker"], r.pano, r.act, r.mask, k(1), True)
+    mem_all, mm_all = spk.encode(params["speaker"], r.pano, r.act, r.mask,
+                                 k(EnvKey.SPEAKER_ENCODE), True)
     # One teacher-forced pass of the speaker scores every instruction it is trained on here: X on
     # each route (NLL; Δ^X's scorer) and its own samples (Δ^A's X̂ on the ground-truth routes,
     # Δ^{A'}'s on the unlabeled ones), decoded (no gradient) in one batch with the dropout of
@@ -233,23 +268,23 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
       mem = _cat([mem_all[r] for r in sampled])
       mem_mask = _cat([mm_all[r] for r in sampled])
       limit = max(decode_limit(X), decode_limit(unl["tokens"]) if Bu else 0)
-      dec = _sample(spk, params["speaker"], mem, mem_mask, k(2), limit, n * N)
+      dec = _sample(spk, params["speaker"], mem, mem_mask, k(EnvKey.SPEAKER_DECODE), limit, n * N)
       tf.append((mem, mem_mask, dec.tokens, dec.tok_mask))
     if tf:
       L = max(t[2].shape[1] for t in tf)
       policy = jnp.arange(sum(t[2].shape[0] for t in tf)) >= n * N  # the samples' rows
       lp, lm = spk.teacher_force(params["speaker"], _cat([t[0] for t in tf]),
                                  _cat([t[1] for t in tf]), _cat([_pad_tokens(t[2], L) for t in tf]),
-                                 _cat([_pad_tokens(t[3], L) for t in tf]), k(2), True,
-                                 decoding_policy=policy)
+                                 _cat([_pad_tokens(t[3], L) for t in tf]),
+                                 k(EnvKey.SPEAKER_DECODE), True, decoding_policy=policy)
       if not bt_frozen:
         out["nll"] = jax.vmap(losses.speaker_nll)(by_env(lp[:N]), by_env(lm[:N]))
       if method.cycle_x:
         t = jax.vmap(functools.partial(losses.batched_cycle_term, follower_scores=False))(
             by_env(lp[N:n * N]), by_env(lm[N:n * N]), by_env(ro_s.logp.T), by_env(ro_s.mask.T),
             bl_s)
-        out.update(cyc_x_speaker=t.scorer.mean(-1), cyc_x_follower=t.sampler.mean(-1),
-                   score_x=t.score)
+        out.update(cyc_x_speaker=t.scorer.mean(-1), cyc_x_follower=t.sampler.mean(-1))
+        scores["x"] = t.score
       if sampled:
         dec_logp = jnp.where(dec.mask, lp[n * N:, :dec.mask.shape[1]], 0.0)
     # The follower's teacher forcing: X on the batch, then the samples on their own episodes.
@@ -262,22 +297,24 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
     toks = _cat([_pad_tokens(x, L) for x, _ in texts])
     tmask = _cat([_pad_tokens(m, L) for _, m in texts])
     th = teacher_horizon or max(b["path"].shape[1] for b in eps)
-    ro_t = rollout.follow(fol, params["follower"], world, _cat_episodes(eps), toks, tmask, k(0),
-                          "teacher", th, None if scenes is None else _cat(scenes))
+    ro_t = rollout.follow(fol, params["follower"], world, _cat_episodes(eps), toks, tmask,
+                          k(EnvKey.TEACHER), "teacher", th,
+                          None if scenes is None else _cat(scenes))
     out["il"] = jax.vmap(losses.il_loss)(rollout.split_envs(rollout.batch_slice(ro_t, 0, N), E))
     if method.cycle_a:
       ro_a = rollout.batch_slice(ro_t, N, 2 * N)
       t = jax.vmap(functools.partial(losses.batched_cycle_term, follower_scores=True))(
           by_env(ro_a.logp.T), by_env(ro_a.mask.T), by_env(dec_logp[:N]), by_env(dec.mask[:N]),
           bl_f)
-      out.update(cyc_a_follower=t.scorer.mean(-1), cyc_a_speaker=t.sampler.mean(-1),
-                 score_a=t.score)
+      out.update(cyc_a_follower=t.scorer.mean(-1), cyc_a_speaker=t.sampler.mean(-1))
+      scores["a"] = t.score
     if Bu:
       ro_u = rollout.batch_slice(ro_t, n_lab * N, n_lab * N + Bu)
       t = losses.batched_cycle_term(ro_u.logp.T, ro_u.mask.T, dec_logp[-Bu:], dec.mask[-Bu:],
                                     bl_u, True)
-      out_u = dict(cyc_u_follower=t.scorer.mean(), cyc_u_speaker=t.sampler.mean(), score_u=t.score)
-    return out, out_u
+      out_u = dict(cyc_u_follower=t.scorer.mean(), cyc_u_speaker=t.sampler.mean())
+      scores["u"] = t.score
+    return out, out_u, Scores(**scores)
 
   def augmentation(params, world, eps, k):
     """The follower's teacher-forced rollout on paths `eps` labelled by the speaker (BT, APS;
@@ -286,17 +323,17 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
     -> the rollout and the terms: il_aug, and with RL (rcm) rl_aug, A2C on sampled rollouts."""
     route = rollout.route_of_batch(world, eps)
     Bu, F = eps["tokens"].shape[0], world.feature_dim
-    emask = _env_mask(k(20), Bu, F, cfg.env_dropout)
+    emask = _env_mask(k(Key.ENV_DROPOUT), Bu, F, cfg.env_dropout)
     sp = jax.lax.stop_gradient(params["speaker"])
     mem, mem_mask = spk.encode(sp, route.pano, route.act, route.mask, None, False, emask)
     dec = spk.greedy(sp, mem, mem_mask, decode_limit(eps["tokens"]))
     xa = jax.lax.stop_gradient(dec.tokens)
     th = teacher_horizon or eps["path"].shape[1]
-    ro = rollout.follow(fol, params["follower"], world, eps, xa, dec.tok_mask, k(21), "teacher",
-                        th, env_mask=emask)
+    ro = rollout.follow(fol, params["follower"], world, eps, xa, dec.tok_mask, k(Key.AUG_TEACHER),
+                        "teacher", th, env_mask=emask)
     terms = dict(il_aug=losses.il_loss(ro))
     if cfg.rl:
-      ro_s = rollout.follow(fol, params["follower"], world, eps, xa, dec.tok_mask, k(22),
+      ro_s = rollout.follow(fol, params["follower"], world, eps, xa, dec.tok_mask, k(Key.AUG_SAMPLE),
                             "sample", s.horizon, env_mask=emask)
       terms["rl_aug"], _ = losses.a2c_loss(ro_s)
     return ro, terms
@@ -311,9 +348,9 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
     P = route.mask.shape[1]
     scene, E = None, 1  # factual only: no scene to look up at every step
     if method.counterfactual:
-      ref = route.pano[jax.random.permutation(k(10), B)] if method.use_reference else None
+      ref = route.pano[jax.random.permutation(k(Key.REF_PERM), B)] if method.use_reference else None
       cf_pano, lam = cre.create(params["creator"], route.pano, route.act, route.mask, ref, X, Xm,
-                                k(11), True)
+                                k(Key.CREATOR), True)
       # The factual copy of the batch (empty scene rows), then the counterfactual one.
       scene, E = _cat([rollout.empty_scene(B, P, F),
                        rollout.Scene(route.nodes, cf_pano[..., :F], route.mask)]), 2
@@ -325,7 +362,8 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
         creator_loss += cfg.w_l2 * aux["creator_l2"]
       if method.creator_adv:
         cf_act = cre.rebuild_action(cf_pano, route.act, route.act_view)
-        d = lambda p, v, a, x=X, xm=Xm: dis.logits(p, v, a, route.mask, x, xm, k(12), True)
+        d = lambda p, v, a, x=X, xm=Xm: dis.logits(p, v, a, route.mask, x, xm,
+                                                   k(Key.DISCRIMINATOR), True)
         sg = jax.lax.stop_gradient
         d_real = d(params["discriminator"], route.pano, route.act)
         d_cf = d(params["discriminator"], sg(cf_pano), sg(cf_act))  # d's loss: not the creator's
@@ -342,7 +380,8 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
           aux["disc_mismatch"] = losses.discriminator_negative(d_mis, cfg.disc_loss)
           total += cfg.w_disc * cfg.w_disc_mismatch * aux["disc_mismatch"]
       total += creator_loss
-    per_env, aux_u = env_terms(params, world, _cat([lab] * E), scene, k(1), baselines["f"][:E],
+    per_env, aux_u, scores = env_terms(params, world, _cat([lab] * E), scene, k(Key.ENV_TERMS),
+                                       baselines["f"][:E],
                                baselines["s"][:E], E, unl if method.cycle_u else None,
                                baselines["u"])
     env_weight = jnp.array([1.0, cfg.w_cf_task][:E])
@@ -353,12 +392,9 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
       if name in per_env:
         total += jnp.sum(cyc_weight * per_env[name])
     for name, v in per_env.items():
-      if name.startswith("score_"):
-        aux[name] = v  # (E, B): baseline updates
-      else:
-        aux[name] = v[0]
-        if E > 1:
-          aux[f"cf_{name}"] = v[1]
+      aux[name] = v[0]
+      if E > 1:
+        aux[f"cf_{name}"] = v[1]
 
     if method.bt:
       aux.update(augmentation(params, world, unl, k)[1])
@@ -366,19 +402,20 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
       # π_APS draws a path from each unlabeled episode's start, as long as that episode's path
       # (the unlabeled sampler's lengths, REFERENCE B6); the frozen speaker labels it and the
       # follower trains on it. The sampler's reward is the follower's loss on its path.
-      paths = rollout.sample_paths(smp, params["sampler"], world, unl, k(30), True)
+      paths = rollout.sample_paths(smp, params["sampler"], world, unl, k(Key.APS_PATHS), True)
       ro, terms = augmentation(params, world, rollout.path_episodes(unl, paths), k)
       aux.update(terms)
       reward = jax.lax.stop_gradient(losses.il_per_episode(ro))
       # Choice: before any history the batch mean is the baseline (the cycle terms start at 0).
       base = jnp.where(baselines["np"] == 0, reward.mean(), baselines["p"])
       aux["aps"] = losses.aps_loss(paths.logp, paths.mask, reward, base)
-      aux.update(aps_reward=reward.mean(), aps_moves=paths.mask.sum(0).mean(), score_p=reward)
+      aux.update(aps_reward=reward.mean(), aps_moves=paths.mask.sum(0).mean())
+      scores = scores._replace(p=reward)
       total += cfg.w_aps * aux["aps"]
     if cfg.aug_labels:  # an augmentation file's paths with its own instructions (run --aug)
       th = teacher_horizon or unl["path"].shape[1]
       ro = rollout.follow(fol, params["follower"], world, unl, unl["tokens"],
-                          unl["tokens"] != PAD, k(23), "teacher", th)
+                          unl["tokens"] != PAD, k(Key.AUG_FILE), "teacher", th)
       aux["il_aug"] = losses.il_loss(ro)
     if method.bt or method.aps or cfg.aug_labels:
       total += cfg.il_weight_aug * aux["il_aug"]
@@ -388,24 +425,25 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
       aux.update(aux_u)
       total += w * (aux["cyc_u_follower"] + aux["cyc_u_speaker"])
     aux["loss"] = total
-    return total, aux
+    return total, (aux, scores)
 
   return loss
 
 
-def _update_baselines(cfg: Config, bl: dict, aux: dict) -> dict:
+def _update_baselines(cfg: Config, bl: dict, scores: Scores) -> dict:
+  """The running means b (and counts n) of each term's rewards: Δ^A's f and Δ^X's s one per
+  environment, Δ^{A'}'s u and APS's p."""
   bl = dict(bl)
   m = cfg.baseline_momentum
-  for name, key in (("score_a", "f"), ("score_x", "s")):
-    if name in aux:
-      scores = aux.pop(name)  # (E, B)
-      for e in range(scores.shape[0]):
-        b, n = losses.update_baseline(bl[key][e], bl["n" + key][e], scores[e], m)
+  for per_env, key in ((scores.a, "f"), (scores.x, "s")):
+    if per_env is not None:  # (E, B)
+      for e in range(per_env.shape[0]):
+        b, n = losses.update_baseline(bl[key][e], bl["n" + key][e], per_env[e], m)
         bl[key] = bl[key].at[e].set(b)
         bl["n" + key] = bl["n" + key].at[e].set(n)
-  for name, key in (("score_u", "u"), ("score_p", "p")):
-    if name in aux:
-      bl[key], bl["n" + key] = losses.update_baseline(bl[key], bl["n" + key], aux.pop(name), m)
+  for reward, key in ((scores.u, "u"), (scores.p, "p")):
+    if reward is not None:
+      bl[key], bl["n" + key] = losses.update_baseline(bl[key], bl["n" + key], reward, m)
   return bl
 
 
@@ -426,13 +464,13 @@ def make_train_step(cfg: Config, agents: Agents, method: Method | None = None,
 
   def train_step(world: sim.World, state: TrainState, labeled: dict, unlabeled: dict):
     key = jax.random.fold_in(state.key, state.step)
-    grads, aux = jax.grad(loss, has_aux=True)(state.params, world, state.baselines, labeled,
-                                              unlabeled, key)
+    grads, (aux, scores) = jax.grad(loss, has_aux=True)(state.params, world, state.baselines,
+                                                        labeled, unlabeled, key)
     updates, opt_state = opt.update(grads, state.opt_state, state.params)
     for a in frozen:  # a frozen agent keeps its parameters exactly (no optimizer momentum)
       updates[a] = jax.tree.map(jnp.zeros_like, updates[a])
     params = optax.apply_updates(state.params, updates)
-    baselines = _update_baselines(cfg, state.baselines, aux)
+    baselines = _update_baselines(cfg, state.baselines, scores)
     aux.update({f"gnorm_{a}": optax.tree.norm(g) for a, g in grads.items()})
     new = state.replace(step=state.step + 1, params=params, opt_state=opt_state,
                         baselines=baselines)

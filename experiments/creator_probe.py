@@ -68,7 +68,8 @@ def make_pushes(cfg, agents, world, route_len: int, batch_size: int):
 
   def aux_of(delta, params, baselines, lab, unl, key):
     ag = dataclasses.replace(agents, creator=NudgedCreator(agents.creator, delta))
-    return train.make_loss(cfg, ag, cfg.method)(params, world, baselines, lab, unl, key)
+    loss, (aux, _) = train.make_loss(cfg, ag, cfg.method)(params, world, baselines, lab, unl, key)
+    return loss, aux
 
   def names_for(params, baselines, lab, unl, key):
     _, aux = jax.eval_shape(aux_of, zero, params, baselines, lab, unl, key)

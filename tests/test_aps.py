@@ -110,7 +110,7 @@ def test_aps_gradient_routing(aps_setup):
   loss = train.make_loss(cfg, agents, cfg.method)
 
   def peaks(name):
-    g = jax.grad(lambda p: loss(p, world, state.baselines, lab, u, jax.random.key(1))[1][name])(
+    g = jax.grad(lambda p: loss(p, world, state.baselines, lab, u, jax.random.key(1))[1][0][name])(
         state.params)
     return {a: jnp.max(jnp.stack([jnp.abs(x).max() for x in jax.tree.leaves(g[a])]))
             for a in train.agents_of(cfg)}

@@ -305,7 +305,7 @@ def term_grads(setup):
   loss = train.make_loss(cfg, agents, cfg.method)
 
   def weighted(params, weights):
-    _, aux = loss(params, world, state.baselines, lab, u, jax.random.key(1))
+    _, (aux, _) = loss(params, world, state.baselines, lab, u, jax.random.key(1))
     return sum(weights[n] * aux[n] for n in weights), aux["loss"]
 
   def grads(weights):
@@ -446,7 +446,7 @@ def test_bt_speaker_nll_keeps_training_the_speaker_on_labels_only(setup):
   nll_only = train.make_loss(cfg, agents, config.METHODS["base"])
   key = jax.random.key(3, impl=cfg.prng_impl)
   grad = lambda f: jax.grad(f, has_aux=True)(state.params, world, state.baselines, lab, u, key)
-  (g_bt, aux), (g_base, _) = jax.jit(lambda: (grad(loss), grad(nll_only)))()
+  (g_bt, (aux, _)), (g_base, _) = jax.jit(lambda: (grad(loss), grad(nll_only)))()
   assert "nll" in aux and any(np.abs(g).max() > 0 for g in jax.tree.leaves(g_bt["speaker"]))
   jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7),
                g_bt["speaker"], g_base["speaker"])
@@ -460,7 +460,7 @@ def test_mismatched_instructions_are_a_negative_that_trains_the_discriminator_on
   lab, u = _batches(ds, unl, cfg, 0)
   loss = train.make_loss(cfg, agents, cfg.method)
   def term(p):
-    aux = loss(p, world, state.baselines, lab, u, jax.random.key(1))[1]
+    aux = loss(p, world, state.baselines, lab, u, jax.random.key(1))[1][0]
     return aux["disc_mismatch"], aux
   g, aux = jax.jit(jax.grad(term, has_aux=True))(state.params)  # one compile for both
   moved = {a for a in g if any(np.abs(x).max() > 0 for x in jax.tree.leaves(g[a]))}
@@ -469,7 +469,7 @@ def test_mismatched_instructions_are_a_negative_that_trains_the_discriminator_on
   assert float(aux["disc_mismatch"]) >= -np.log(1 - float(aux["d_mismatch"])) - 1e-6
   assert "disc_mismatch" not in jax.eval_shape(
       lambda p: train.make_loss(config.make_config("sf_ccc", "smoke"), agents, cfg.method)(
-          p, world, state.baselines, lab, u, jax.random.key(1))[1], state.params)
+          p, world, state.baselines, lab, u, jax.random.key(1))[1][0], state.params)
 
 
 def test_creator_adv_forms_push_d_up_and_only_the_nonsaturating_one_when_d_has_won():
