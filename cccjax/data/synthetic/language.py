@@ -1,4 +1,4 @@
-"""Instructions: a grammar that describes a path in R2R style, and the R2R tokenizer / vocab.
+"""Instructions: a grammar that describes a path in R2R style, and the vocabulary it builds.
 
 A path is first read as events: the turn at each step, computed from the real relative heading
 between the way the agent faces (its start heading, then the direction of its last move) and the
@@ -23,19 +23,17 @@ from __future__ import annotations
 import collections
 import dataclasses
 import math
-import re
-import string
 from typing import Iterable, Sequence
 
 import numpy as np
 
 from cccjax.constants import NUM_HEADINGS, VIEW_STEP
 from cccjax.data.graphs import direction
+from cccjax.data.vocab import split_sentence as tokenize  # the one tokenizer (REFERENCE C4)
 from cccjax.data.synthetic.houses import House
 from cccjax.data.synthetic.lexicon import CATEGORIES, LANDMARKS, ROOM_WORDS
 from cccjax.data.synthetic.render import LANDMARK_MIN_WEIGHT, Rendered
 
-_SPLIT = re.compile(r"(\W+)")
 SPECIALS = ("<PAD>", "<UNK>", "<EOS>")
 PASS_RADIUS = 2.6
 STOP_RADIUS = 2.4
@@ -45,19 +43,6 @@ ROOM_TURN_DROP = 0.8
 TOWARD_PROB = 0.75
 TURN_WITH_TOWARD = 0.3  # "turn left and walk toward the sofa"
 TOWARD_WEIGHT = 0.35  # how clearly the chosen way's view must show that landmark
-
-
-def tokenize(sentence: str) -> list[str]:
-  """REFERENCE C4: split on (\\W+), lower-case, punctuation runs into characters (not '...')."""
-  toks: list[str] = []
-  for word in (w.strip().lower() for w in _SPLIT.split(sentence.strip())):
-    if not word:
-      continue
-    if all(c in string.punctuation for c in word) and not all(c == "." for c in word):
-      toks.extend(word)
-    else:
-      toks.append(word)
-  return toks
 
 
 def build_vocab(instructions: Iterable[str], min_count: int) -> list[str]:
