@@ -258,40 +258,61 @@ def viewpoint_id(seed: int, scan: str, k: int) -> str:
   return hashlib.sha256(f"cccjax-synthetic/{seed}/{scan}/{k}".encode()).hexdigest()[:32]
 
 
+class _Redraw(Exception):
+  """A draw of `_try_build` that gives no valid house: draw again, with the floor area scaled by
+  `area_factor` (a house with too few or too many viewpoints for VP_RANGE nudges its footprint)."""
+
+  def __init__(self, why: str, area_factor: float = 1.0):
+    super().__init__(why)
+    self.area_factor = area_factor
+
+
 def build_house(rng: np.random.Generator, scan: str, seed: int, n_floors: int,
                 floor_area: float) -> House:
   area = floor_area
   for _ in range(50):
-    house = _try_build(rng, scan, seed, n_floors, area)
-    if isinstance(house, House):
-      return house
-    if house == "many":  # out of VP_RANGE: nudge the footprint and draw again
-      area *= 0.93
-    elif house == "few":
-      area *= 1.07
+    try:
+      return _try_build(rng, scan, seed, n_floors, area)
+    except _Redraw as redraw:
+      area *= redraw.area_factor
   raise RuntimeError(f"house {scan}: no valid floor plan ({n_floors} floors, {floor_area:.0f} m^2"
                      f" each) after 50 tries")
 
 
-def _try_build(rng, scan, seed, n_floors, floor_area) -> House | str | None:
+def _try_build(rng, scan, seed, n_floors, floor_area) -> House:
+  """One draw, in named steps, each drawing from `rng` in turn; a draw that fails raises _Redraw."""
+  leaves, stairs_leaf, adj, floor_z = _floor_plan(rng, n_floors, floor_area)
+  rooms, doors = _rooms_and_doors(rng, leaves, adj, n_floors, stairs_leaf)
+  vps, edges, flights, removed = _viewpoints(rng, rooms, doors, floor_z, n_floors)
+  vps, edges, flights = _renumber(rng, vps, edges, flights, removed)
+  return _finish(rng, scan, seed, n_floors, floor_z, rooms, doors, vps, edges, flights)
+
+
+def _floor_plan(rng, n_floors: int, floor_area: float):
+  """The footprint cut into room rectangles (`leaves`, the same on every floor), the stairs' leaf
+  (-1 with one floor), the leaves' shared walls and each floor's height."""
   aspect = rng.uniform(0.7, 1.5)
   W = math.sqrt(floor_area * aspect)
   H = floor_area / W
   ox, oy = rng.uniform(-8, 8, size=2)
   leaves = _partition(rng, Rect(ox, oy, ox + W, oy + H))
   if len(leaves) < 2:
-    return None
+    raise _Redraw("one room")
   stairs_leaf = -1
   if n_floors > 1:
     ok = [i for i, r in enumerate(leaves) if max(r.w, r.h) >= 4.2 and min(r.w, r.h) >= MIN_ROOM
           and r.area <= 30.0]
     if not ok:
-      return None
+      raise _Redraw("no room fits the stairs")
     stairs_leaf = ok[rng.integers(len(ok))]
   adj = _adjacency(leaves)
   base_z = rng.uniform(-1.0, 1.0)
   floor_z = tuple(base_z + f * FLOOR_HEIGHT for f in range(n_floors))
+  return leaves, stairs_leaf, adj, floor_z
 
+
+def _rooms_and_doors(rng, leaves, adj, n_floors: int, stairs_leaf: int):
+  """Each floor's rooms (typed) and doors."""
   rooms: list[Room] = []
   doors: list[Door] = []
   for f in range(n_floors):
@@ -318,7 +339,7 @@ def _try_build(rng, scan, seed, n_floors, floor_area) -> House | str | None:
       elif rng.random() < (0.45 if hall else 0.2):
         chosen.append(k)
     if len({find(a) for a in range(len(leaves))}) != 1:
-      return None  # the partition's walls left a room unreachable
+      raise _Redraw("a room is unreachable")  # the partition's walls left it so
     for k in sorted(chosen):
       a, b, axis, coord, lo, hi = adj[k]
       width = rng.uniform(0.9, 1.3)
@@ -329,6 +350,12 @@ def _try_build(rng, scan, seed, n_floors, floor_area) -> House | str | None:
       rooms[first + a].doors.append(d)
       rooms[first + b].doors.append(d)
 
+  return rooms, doors
+
+
+def _viewpoints(rng, rooms, doors, floor_z, n_floors: int):
+  """Viewpoints (a grid per room, stair landings and flights, one per door), their edges, the
+  flights' chains and the grid viewpoints removed near doors (dropped by `_renumber`)."""
   vps: list[Viewpoint] = []
   edges: set[tuple[int, int]] = set()
 
@@ -433,7 +460,11 @@ def _try_build(rng, scan, seed, n_floors, floor_area) -> House | str | None:
                  if comp[ka] != comp[kb])
       link(best[1], best[2])
 
-  # Renumber without the dropped grid viewpoints; add a few excluded ones like the real data.
+  return vps, edges, flights, removed
+
+
+def _renumber(rng, vps, edges, flights, removed):
+  """Without the removed grid viewpoints; plus a few excluded ones like the real data."""
   keep = [i for i in range(len(vps)) if i not in removed]
   new = {old: k for k, old in enumerate(keep)}
   vps = [vps[i] for i in keep]
@@ -446,7 +477,11 @@ def _try_build(rng, scan, seed, n_floors, floor_area) -> House | str | None:
     ang = rng.uniform(0, 2 * math.pi)
     p = src.pos + np.array([0.3 * math.sin(ang), 0.3 * math.cos(ang), 0.0])
     vps.append(Viewpoint(p, src.floor, src.room, "room", included=False))
+  return vps, edges, flights
 
+
+def _finish(rng, scan, seed, n_floors, floor_z, rooms, doors, vps, edges, flights) -> House:
+  """Degree cap, objects, camera heights and yaws, ids; too few or too many viewpoints: _Redraw."""
   edges = _cap_degree(vps, edges)
   objects = _furnish(rng, rooms, doors, vps, floor_z, flights)
   n = len(vps)
@@ -458,8 +493,10 @@ def _try_build(rng, scan, seed, n_floors, floor_area) -> House | str | None:
   yaws = [float(rng.uniform(0, 2 * math.pi)) for _ in range(n)]
   ids = [viewpoint_id(seed, scan, k) for k in range(n)]
   n_inc = sum(v.included for v in vps)
-  if not VP_RANGE[0] <= n_inc <= VP_RANGE[1]:
-    return "few" if n_inc < VP_RANGE[0] else "many"
+  if n_inc < VP_RANGE[0]:
+    raise _Redraw(f"{n_inc} viewpoints", area_factor=1.07)
+  if n_inc > VP_RANGE[1]:
+    raise _Redraw(f"{n_inc} viewpoints", area_factor=0.93)
   house = House(scan, n_floors, floor_z, rooms, doors, vps, ids, heights, yaws,
                 sorted(edges), objects, flights)
   _check(house)
