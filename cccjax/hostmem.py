@@ -5,7 +5,7 @@ step), and glibc serves such large blocks with new mappings: the kernel faults i
 every 4 KiB page at its first touch, 105,000 faults per step, 15% of the step's CPU time in the
 kernel. glibc 2.35+ asks for 2 MiB pages on those mappings with the tunable
 `glibc.malloc.hugetlb=1` (the kernel's THP mode `madvise` or `always` grants them): 600 faults
-a step, and the step 1.19x as fast (README, Performance: huge pages). Tunables are read when
+a step, and the step 1.19x as fast (docs/performance.md: huge pages). Tunables are read when
 a process starts, so `python -m experiments.<cli>` re-executes itself once with the tunable
 set, before it imports anything heavy. Values are unchanged: only the page size of the
 buffers differs. `CCCJAX_HUGE_PAGES=0` turns this off; a `GLIBC_TUNABLES` that already sets

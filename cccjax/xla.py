@@ -2,8 +2,8 @@
 
 XLA:CPU hands every fused kernel to LLVM at -O3 (`xla_backend_optimization_level=3`), and a
 train step is thousands of kernels: most of its compile is LLVM's. At -O1 the sf_ccc step
-compiles 6-14% faster and runs as fast, at the smoke, cpu and paper scales (README,
-Performance). Other backends, and a level set in XLA_FLAGS, keep XLA's own choice.
+compiles 6-14% faster and runs as fast, at the smoke, cpu and paper scales (docs/performance.md).
+Other backends, and a level set in XLA_FLAGS, keep XLA's own choice.
 """
 
 from __future__ import annotations

@@ -300,7 +300,7 @@ def test_ensure_world_regenerates_when_a_size_changes(tmp_path):
 
 
 def test_a_larger_val_unseen_split_leaves_training_and_test_paths_unchanged():
-  """`lowres2` is `lowres` with more val_unseen houses and paths (README, The low-resource
+  """`lowres2` is `lowres` with more val_unseen houses and paths (docs/results.md, The low-resource
   protocol): the training episodes must be the same, and test the same paths."""
   from cccjax.data.synthetic.world import build_world
   base, wide = world_config("lowres"), world_config("lowres2")

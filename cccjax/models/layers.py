@@ -67,7 +67,7 @@ def param_count(params) -> int:
 # EnvDrop repeats a view's 4 angle values 32 times (REFERENCE C8). Arrays here carry them once;
 # a layer reading them keeps EnvDrop's parameter shape (one row per copy, the same initialisation)
 # and sums each value's 32 rows before its product: the same function, without materialising,
-# concatenating and multiplying the copies at every rollout step (README, Performance).
+# concatenating and multiplying the copies at every rollout step (docs/performance.md).
 
 _EXTRA = ANGLE_FEAT_DIM - ANGLE_DIM  # nominal minus stored size of one angle block
 
@@ -186,7 +186,7 @@ def keep_mask(key: jax.Array, shape: tuple[int, ...], keep: float) -> jax.Array:
   function of `key`: each entry hashes its flat index with two seeds drawn from the key.
   Why not jax.random.bernoulli: XLA:CPU's generators cost 3-12 ns per element (60 ms for one
   64 x 36 x 2048 mask, drawn at every rollout step); the hash is fused elementwise integer
-  arithmetic (2.6 ms), and under remat it is recomputed, not stored (README, Performance)."""
+  arithmetic (2.6 ms), and under remat it is recomputed, not stored (docs/performance.md)."""
   return _hash_bits(key, shape) < _threshold(keep)
 
 
@@ -221,7 +221,7 @@ def categorical(key: jax.Array, logits: jax.Array) -> jax.Array:
   """A sample of the last axis's softmax(logits) (entries at -inf never), as
   jax.random.categorical by the Gumbel-max trick, with keep_mask's hash bits for the noise:
   the speaker samples a (B, V) draw at every decoding step, and XLA:CPU's generator spent
-  3-12 ns per element on it (README, Performance)."""
+  3-12 ns per element on it (docs/performance.md)."""
   return argmax(logits - jnp.log(-jnp.log(open_uniform(_hash_bits(key, logits.shape)))))
 
 
@@ -353,7 +353,7 @@ def run_lstms(weights, states, xs: jax.Array, mask: jax.Array, reverse):
   bias = jnp.stack([w[2] for w in weights])[:, None]  # (D, 1, 4H)
 
   # The input projections of every step in one matmul, out of the loop: inside it they were a
-  # small matmul per step, forward, recomputed and backward (README, Performance).
+  # small matmul per step, forward, recomputed and backward (docs/performance.md).
   xw = jnp.einsum("ldbi,dik->ldbk", x, w_in)  # (L, D, B, 4H)
 
   def cell(carry, inp):

@@ -241,7 +241,7 @@ class Speaker:
     recomputed by teacher forcing with the rng `decode` was given (the same dropout masks), so
     that its gradient is the sample's score-function gradient. Differentiating the decoding loop
     instead runs max_len small recurrent steps backwards; teacher forcing has the LSTM's input
-    projections and the whole readout as a few large matmuls (README, Performance)."""
+    projections and the whole readout as a few large matmuls (docs/performance.md)."""
     logp, _ = self.teacher_force(params, memory, mem_mask, dec.tokens, dec.tok_mask, rng, train,
                                  decoding_policy=True)
     return jnp.where(dec.mask, logp, 0.0)

@@ -121,12 +121,12 @@ SIZES: dict[str, WorldConfig] = {
 
 
 # `lowres` with val_unseen as large as test (10 houses, 500 paths): checkpoint selection on 750
-# episodes of 6 houses picked evaluation noise (README, The low-resource protocol).
+# episodes of 6 houses picked evaluation noise (docs/results.md, The low-resource protocol).
 SIZES["lowres2"] = dataclasses.replace(SIZES["lowres"], name="lowres2", val_unseen_houses=10,
                                        val_unseen_paths=500)
 # `lowres2` plus 36 houses without instructions. Choice (paper silent; its unlabelled paths are in
 # R2R's labelled houses): augmentation's sampled paths see 40 houses, as `small` trains in, while
-# the labels stay in 4 (README, The low-resource protocol).
+# the labels stay in 4 (docs/results.md, The low-resource protocol).
 SIZES["lowres3"] = dataclasses.replace(SIZES["lowres2"], name="lowres3", unlabeled_houses=36)
 
 
