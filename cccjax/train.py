@@ -503,9 +503,8 @@ def make_phased_step(cfg: Config, agents: Agents, mesh: jax.sharding.Mesh | None
 
 
 def release_host_memory() -> None:
-  """Returns freed heap pages to the OS (glibc; elsewhere a no-op). XLA's compiler frees a GB or
-  more at the paper scale that glibc keeps in its arenas, and the step's buffers, allocated apart
-  from them, would add to it: peak RSS of sf_ccc at paper-64 is 3.9 GB with this, 5.5 without."""
+  """Returns freed heap pages to the OS (glibc; elsewhere a no-op): the compiler's freed heap,
+  which glibc keeps, would add to the step's buffers (docs/performance.md, What changed)."""
   try:
     trim = ctypes.CDLL("libc.so.6").malloc_trim
   except (OSError, AttributeError):

@@ -145,12 +145,9 @@ class CreatorModule(nn.Module):
 
   def lambda_logits(self, pano: jax.Array, u: jax.Array, ctx: jax.Array | None = None,
                     tok_mask: jax.Array | None = None) -> jax.Array:
-    """Deviation from Eq. 11 by default (measured): with the literal u^T W3 v_k, a push on every λ
-    at once (the task losses on Ē up, L_ℓ2 down) moves all of W3 coherently, and under Adam the
-    logits passed ±17 within 100-200 steps at the cpu scale: every λ saturated at 1 (L_ℓ2 weight
-    0.1-0.5) or 0 (weight 1), with zero gradient afterwards. Centring the views per panorama makes
-    W3's gradient vanish for a view-uniform push, which a scalar bias takes instead, so W3 learns
-    only which views to keep."""
+    """Deviation from Eq. 11 by default (README, Choices: the literal form saturates): centring
+    the views per panorama makes W3's gradient vanish for a push on every λ at once, which a
+    scalar bias takes instead, so W3 learns only which views to keep."""
     # pano: (B, T, 36, D); u: (B, H); ctx: (B, L, H); tok_mask: (B, L) -> (B, T, 36) logits
     w = self.w3(u)
     if self.lambda_logit == "paper":
