@@ -136,7 +136,7 @@ METHODS: dict[str, Method] = {
 @dataclasses.dataclass(frozen=True)
 class Scale:
   """Everything that changes with the compute budget: the world, the schedule, batches, horizons
-and the agents' sizes (`model`: models.ModelConfig fields; `models.model_config` reads them)."""
+  and the agents' sizes (`model`: models.ModelConfig fields; `models.model_config` reads them)."""
   world: str  # synthetic world size used by default at this scale
   batch: int
   unlabeled_batch: int

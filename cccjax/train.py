@@ -221,7 +221,7 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
     along its batch axis and `scene` (None: factual only) overrides each copy's views (the
     factual copy's scene rows are empty). Every model runs once on the folded batch; only the
     cheap per-episode losses are vmapped over the environments (`_by_env`). Returns the terms,
-    (E,) each ((E, B) per-episode scores), and with `unl` (unlabeled paths, factual env) the
+    (E,) each, and with `unl` (unlabeled paths, factual env) the
     terms of Δ^{A'} on them (scalars, baseline `bl_u`; empty without), and the cycle terms'
     per-episode rewards (`Scores`).
 
@@ -333,8 +333,8 @@ def make_loss(cfg: Config, agents: Agents, method: Method) -> Callable:
                         "teacher", th, env_mask=emask)
     terms = dict(il_aug=losses.il_loss(ro))
     if cfg.rl:
-      ro_s = rollout.follow(fol, params["follower"], world, eps, xa, dec.tok_mask, k(Key.AUG_SAMPLE),
-                            "sample", s.horizon, env_mask=emask)
+      ro_s = rollout.follow(fol, params["follower"], world, eps, xa, dec.tok_mask,
+                            k(Key.AUG_SAMPLE), "sample", s.horizon, env_mask=emask)
       terms["rl_aug"], _ = losses.a2c_loss(ro_s)
     return ro, terms
 

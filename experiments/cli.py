@@ -1,5 +1,5 @@
 """What the command-line programs share: their usage error, checked numeric options, the cache,
-configs from --preset/--scale/--set, and one guarded call of the training library."""
+configs from --preset/--scale/--set, and the exit codes of a run."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import argparse
 import dataclasses
 import json
 import sys
-from typing import Sequence
+from typing import Callable, Sequence
 
 from cccjax.errors import UsageError  # noqa: F401  (the programs import both from here)
 from cccjax.experiment import DEFAULT_CACHE  # noqa: F401
@@ -92,12 +92,11 @@ def input_errors() -> tuple[type[Exception], ...]:
   return (UsageError, FileNotFoundError, GraphError, EpisodeError, FeatureStoreError)
 
 
-def train_guarded(cfg, data: dict, workdir: str | None, **options) -> int:
-  """experiment.train_and_evaluate as a program's exit code: 0 done, 2 bad input (one line on
-  stderr), 3 a non-finite loss (the last good checkpoint named)."""
-  from cccjax import experiment
+def exit_code(run: Callable[[], object]) -> int:
+  """`run()` (building a config, resolving data, training) as a program's exit code: 0 done,
+  2 bad input (one line on stderr), 3 a non-finite loss (the last good checkpoint named)."""
   try:
-    experiment.train_and_evaluate(cfg, data, workdir, **options)
+    run()
   except input_errors() as err:
     print(f"error: {err}", file=sys.stderr)
     return 2

@@ -16,7 +16,7 @@ import json
 import os
 import sys
 
-from experiments.cli import DEFAULT_CACHE, build_config, input_errors, train_guarded
+from experiments.cli import DEFAULT_CACHE, build_config, exit_code
 
 # (name, feature store, --set items)
 VARIANTS = (("normal", "auto", []), ("vision zeroed", "none", []),
@@ -41,14 +41,15 @@ def main(argv=None) -> int:
     path = os.path.join(workdir, "results.json")
     if not os.path.exists(path):
       from cccjax import experiment
-      try:
+
+      def train():
         cfg = build_config(args.preset, args.scale, args.seed, args.steps or None, sets)
         data = experiment.resolve_data("synthetic", None, features, 0, cfg.s.world,
                                        args.cache_dir)
-      except input_errors() as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-      rc = train_guarded(cfg, data, workdir, cache_dir=args.cache_dir, progress=False)
+        experiment.train_and_evaluate(cfg, data, workdir, cache_dir=args.cache_dir,
+                                      progress=False)
+
+      rc = exit_code(train)
       if rc:
         return rc
     with open(path) as f:

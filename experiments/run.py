@@ -18,8 +18,8 @@ import dataclasses
 import os
 import sys
 
-from experiments.cli import (DEFAULT_CACHE, UsageError, build_config, input_errors, int_at_least,
-                             list_presets, train_guarded)
+from experiments.cli import (DEFAULT_CACHE, UsageError, build_config, exit_code, int_at_least,
+                             list_presets)
 
 
 def parse_args(argv):
@@ -65,35 +65,35 @@ def distributed_args(args) -> dict | None:
               process_id=args.process_id)
 
 
-def main(argv=None) -> int:
+def train(args) -> None:
   from cccjax import experiment
+  dist = distributed_args(args)
+  if dist is not None:  # before anything asks jax for its devices
+    import jax
+    jax.distributed.initialize(**dist)
+  cfg = build_config(args.preset, args.scale, args.seed, args.steps, args.set)
+  data = experiment.resolve_data(args.data, args.data_dir, args.features, args.world_seed,
+                                 cfg.s.world, args.cache_dir)
+  if args.aug:
+    m = cfg.method
+    if m.cycle_u or m.bt or m.aps:
+      raise UsageError(f"--aug: preset {cfg.preset} draws its own unlabeled paths; --aug"
+                       " trains a base preset (e.g. sf_base) on the file's instructions")
+    if not os.path.isfile(args.aug):
+      raise UsageError(f"--aug {args.aug}: file not found")
+    cfg = dataclasses.replace(cfg, aug_labels=True)
+    data = dict(data, aug=os.path.abspath(args.aug))
+  experiment.train_and_evaluate(cfg, data, args.workdir, cache_dir=args.cache_dir,
+                                ckpt_every=args.ckpt_every, progress=args.progress,
+                                tensorboard=args.tensorboard)
+
+
+def main(argv=None) -> int:
   args = parse_args(argv)
   if args.list:
     print(list_presets())
     return 0
-  try:
-    dist = distributed_args(args)
-    if dist is not None:  # before anything asks jax for its devices
-      import jax
-      jax.distributed.initialize(**dist)
-    cfg = build_config(args.preset, args.scale, args.seed, args.steps, args.set)
-    data = experiment.resolve_data(args.data, args.data_dir, args.features, args.world_seed,
-                                   cfg.s.world, args.cache_dir)
-    if args.aug:
-      m = cfg.method
-      if m.cycle_u or m.bt or m.aps:
-        raise UsageError(f"--aug: preset {cfg.preset} draws its own unlabeled paths; --aug"
-                         " trains a base preset (e.g. sf_base) on the file's instructions")
-      if not os.path.isfile(args.aug):
-        raise UsageError(f"--aug {args.aug}: file not found")
-      cfg = dataclasses.replace(cfg, aug_labels=True)
-      data = dict(data, aug=os.path.abspath(args.aug))
-  except input_errors() as err:
-    print(f"error: {err}", file=sys.stderr)
-    return 2
-  return train_guarded(cfg, data, args.workdir, cache_dir=args.cache_dir,
-                       ckpt_every=args.ckpt_every, progress=args.progress,
-                       tensorboard=args.tensorboard)
+  return exit_code(lambda: train(args))
 
 
 if __name__ == "__main__":

@@ -19,8 +19,8 @@ import sys
 
 import numpy as np
 
-from experiments.cli import (DEFAULT_CACHE, UsageError, build_config, input_errors, int_at_least,
-                             parse_overrides, train_guarded)
+from experiments.cli import (DEFAULT_CACHE, UsageError, build_config, exit_code, int_at_least,
+                             parse_overrides)
 
 FOLLOWER = ("sr", "spl", "ne", "osr", "tl", "ndtw")
 SPEAKER = ("bleu1", "bleu4", "cider", "meteor", "rouge_l")
@@ -131,14 +131,14 @@ def train_one(args, preset: str, seed: int, workdir: str) -> dict:
     raise SystemExit(2)
   if not os.path.exists(path):
     from cccjax import experiment
-    try:
+
+    def train():
       cfg = build_config(preset, args.scale, seed, args.steps, sets_of(args.set, preset))
       data = experiment.resolve_data(args.data, args.data_dir, args.features, 0, cfg.s.world,
                                      args.cache_dir)
-    except input_errors() as err:
-      print(f"error: {err}", file=sys.stderr)
-      raise SystemExit(2) from None
-    rc = train_guarded(cfg, data, workdir, cache_dir=args.cache_dir, progress=False)
+      experiment.train_and_evaluate(cfg, data, workdir, cache_dir=args.cache_dir, progress=False)
+
+    rc = exit_code(train)
     if rc != 0:
       raise SystemExit(rc)
   with open(path) as f:
