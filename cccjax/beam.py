@@ -25,6 +25,7 @@ import numpy as np
 
 from cccjax import losses, metrics, rollout, sim, xla
 from cccjax.constants import LOW_STOP, PAD
+from cccjax.data.r2r import Batch
 from cccjax.models.follower import LOW_START, LowInput
 from cccjax.models.layers import skip_step
 
@@ -52,7 +53,7 @@ def _take(x, idx):
   return jnp.take_along_axis(x, idx.reshape(idx.shape + (1,) * (x.ndim - 2)), axis=1)
 
 
-def search(follower, params, world: sim.World, batch: dict, tokens, tok_mask, width: int,
+def search(follower, params, world: sim.World, batch: Batch, tokens, tok_mask, width: int,
            horizon: int) -> Candidates:
   """Beam search of width `width` from each episode's start (greedy: no dropout)."""
   B, W, T = tokens.shape[0], width, horizon
@@ -63,8 +64,8 @@ def search(follower, params, world: sim.World, batch: dict, tokens, tok_mask, wi
 
   ctx, ctx_mask, fs0 = follower.encode(params, tokens, tok_mask)
   ctx, ctx_mask, fs0 = rep(ctx), rep(ctx_mask), jax.tree.map(rep, fs0)
-  st0 = sim.reset(world, rep(batch["scan"]), rep(batch["start"]), rep(batch["heading"]),
-                  rep(batch["goal"]))
+  st0 = sim.reset(world, rep(batch.scan), rep(batch.start), rep(batch.heading),
+                  rep(batch.goal))
   hist0 = jnp.broadcast_to(wide(st0.node)[..., None], (B, W, T + 1))
   vhist0 = jnp.broadcast_to(wide(st0.view)[..., None], (B, W, T + 1))
   neg = jnp.full((B, W), -jnp.inf, jnp.float32)
@@ -154,7 +155,7 @@ def search(follower, params, world: sim.World, batch: dict, tokens, tok_mask, wi
                     visited=jnp.moveaxis(visited, 0, 1), visited_ok=jnp.moveaxis(visited_ok, 0, 1))
 
 
-def speaker_logp(speaker, params, world: sim.World, batch: dict, cands: Candidates,
+def speaker_logp(speaker, params, world: sim.World, batch: Batch, cands: Candidates,
                  max_route: int) -> jax.Array:
   """(B, C) log P_s(X | route) per word of each episode's instruction X, for every candidate."""
   B, C, T1 = cands.nodes.shape
@@ -162,10 +163,10 @@ def speaker_logp(speaker, params, world: sim.World, batch: dict, cands: Candidat
   nodes, length = rollout.compact_path(cands.nodes.reshape(B * C, T1),
                                        cands.valid.reshape(B * C, T1))
   length = jnp.maximum(length, 1)
-  route = rollout.route_from_nodes(world, rep(batch["scan"]), nodes[:, :max_route],
-                                   jnp.minimum(length, max_route), rep(batch["heading"]))
+  route = rollout.route_from_nodes(world, rep(batch.scan), nodes[:, :max_route],
+                                   jnp.minimum(length, max_route), rep(batch.heading))
   mem, mask = speaker.encode(params, route.pano, route.act, route.mask)
-  tokens = rep(batch["tokens"])
+  tokens = rep(batch.tokens)
   logp, tmask = speaker.teacher_force(params, mem, mask, tokens, tokens != PAD)
   return losses.mean_logp(logp, tmask).reshape(B, C)
 
@@ -177,14 +178,14 @@ def make_beam_eval(follower, speaker, width: int, horizon: int, max_route: int |
   max_route = max_route or horizon + 1
 
   @functools.partial(jax.jit, compiler_options=xla.compiler_options())
-  def run(f_params, s_params, world: sim.World, batch: dict):
-    tokens = batch["tokens"]
+  def run(f_params, s_params, world: sim.World, batch: Batch):
+    tokens = batch.tokens
     c = search(follower, f_params, world, batch, tokens, tokens != PAD, width, horizon)
     B, C, T1 = c.nodes.shape
     rep = lambda x: jnp.repeat(x, C, axis=0)
     per = metrics.navigation_metrics(
-        world.graphs.dist, rep(batch["scan"]), c.nodes.reshape(-1, T1), c.valid.reshape(-1, T1),
-        rep(batch["start"]), rep(batch["goal"]), rep(batch["path"]), rep(batch["path_len"]))
+        world.graphs.dist, rep(batch.scan), c.nodes.reshape(-1, T1), c.valid.reshape(-1, T1),
+        rep(batch.start), rep(batch.goal), rep(batch.path), rep(batch.path_len))
     per = {k: v.reshape(B, C) for k, v in per.items()}
     f_score = jnp.where(c.ok, c.logp / jnp.maximum(c.steps, 1), -jnp.inf)
     s_score = (jnp.zeros_like(f_score) if s_params is None else

@@ -245,6 +245,11 @@ class Config:
     if self.path_min_edges > self.path_max_edges:
       raise ConfigError("config field", "path_min_edges", self.path_min_edges,
                         f"at most path_max_edges ({self.path_max_edges})")
+    m = self.method
+    if self.aug_labels and (m.cycle_u or m.bt or m.aps):  # the unlabeled batch is the file's
+      raise ConfigError("config field", "aug_labels", self.aug_labels,
+                        f"no augmentation file: method {m.name!r} draws its own unlabeled paths"
+                        " (a file trains a base preset, e.g. sf_base, on its instructions)")
 
   @property
   def rl(self) -> bool:

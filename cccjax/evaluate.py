@@ -16,7 +16,7 @@ import numpy as np
 
 from cccjax import losses, metrics, rollout, sim, text_metrics, walkers, xla
 from cccjax.constants import LEVEL_ROW, NUM_HEADINGS, PAD, VIEW_STEP
-from cccjax.data.r2r import Episodes
+from cccjax.data.r2r import Batch, Episodes
 from cccjax.data.vocab import Vocab
 
 
@@ -37,13 +37,13 @@ def make_follower_eval(follower, horizon: int) -> Callable:
   """(params, world, batch) -> (per-episode metrics, nodes, views, valid), jitted."""
 
   @functools.partial(jax.jit, compiler_options=xla.compiler_options())
-  def run(params, world: sim.World, batch: dict):
-    tokens = batch["tokens"]
+  def run(params, world: sim.World, batch: Batch):
+    tokens = batch.tokens
     ro = rollout.follow(follower, params, world, batch, tokens, tokens != PAD, jax.random.key(0),
                         "greedy", horizon, train=False)
-    per = metrics.navigation_metrics(world.graphs.dist, batch["scan"], ro.nodes.T, ro.valid.T,
-                                     batch["start"], batch["goal"], batch["path"],
-                                     batch["path_len"])
+    per = metrics.navigation_metrics(world.graphs.dist, batch.scan, ro.nodes.T, ro.valid.T,
+                                     batch.start, batch.goal, batch.path,
+                                     batch.path_len)
     return per, ro.nodes.T, ro.views.T, ro.valid.T
 
   return run
@@ -71,8 +71,8 @@ def evaluate_baseline(world, episodes: Episodes, agent: str, seed: int) -> dict:
   """A baseline agent (REFERENCE D2) over the whole split in one batch (they are cheap)."""
   b = episodes.take(np.arange(len(episodes)))
   w = jax.device_get(walkers.run_baseline_jit(world, b, agent, jax.random.key(seed)))
-  per = jax.jit(metrics.navigation_metrics)(world.graphs.dist, b["scan"], w.nodes, w.valid,
-                                            b["start"], b["goal"], b["path"], b["path_len"])
+  per = jax.jit(metrics.navigation_metrics)(world.graphs.dist, b.scan, w.nodes, w.valid,
+                                            b.start, b.goal, b.path, b.path_len)
   return metrics.summarize(jax.device_get(per))
 
 
@@ -90,7 +90,7 @@ def path_groups(episodes: Episodes) -> dict[str, list[int]]:
 
 def make_speaker_eval(speaker, max_len: int) -> Callable:
   @functools.partial(jax.jit, compiler_options=xla.compiler_options())
-  def run(params, world: sim.World, batch: dict):
+  def run(params, world: sim.World, batch: Batch):
     route = rollout.route_of_batch(world, batch)
     mem, mask = speaker.encode(params, route.pano, route.act, route.mask)
     return speaker.greedy(params, mem, mask, max_len).tokens
@@ -137,11 +137,11 @@ def make_creator_eval(creator, use_reference: bool) -> Callable:
   each episode is another episode's route at the same step (a fixed permutation per key)."""
 
   @functools.partial(jax.jit, compiler_options=xla.compiler_options())
-  def run(params, world: sim.World, batch: dict, key):
+  def run(params, world: sim.World, batch: Batch, key):
     route = rollout.route_of_batch(world, batch)
     B = route.mask.shape[0]
     ref = route.pano[jax.random.permutation(key, B)] if use_reference else None
-    tokens = batch["tokens"]
+    tokens = batch.tokens
     _, lam = creator.create(params, route.pano, route.act, route.mask, ref, tokens,
                             tokens != PAD)
     return lam, route.mask
@@ -189,20 +189,20 @@ def make_aps_check(agents, low_teacher_horizon: int) -> Callable:
   fol, spk = agents.follower, agents.speaker
 
   @functools.partial(jax.jit, compiler_options=xla.compiler_options())
-  def run(params, world: sim.World, batch: dict, key):
+  def run(params, world: sim.World, batch: Batch, key):
     paths = rollout.sample_paths(agents.sampler, params["sampler"], world, batch, key, False)
     both = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), batch,
                         rollout.path_episodes(batch, paths))
     route = rollout.route_of_batch(world, both)
     mem, mask = spk.encode(params["speaker"], route.pano, route.act, route.mask)
-    dec = spk.greedy(params["speaker"], mem, mask, both["tokens"].shape[1])
-    horizon = low_teacher_horizon if fol.low_level else both["path"].shape[1]
+    dec = spk.greedy(params["speaker"], mem, mask, both.tokens.shape[1])
+    horizon = low_teacher_horizon if fol.low_level else both.path.shape[1]
     ro = rollout.follow(fol, params["follower"], world, both, dec.tokens, dec.tok_mask,
                         jax.random.key(0), "teacher", horizon, train=False)
     loss = losses.il_per_episode(ro)
-    B = batch["scan"].shape[0]
+    B = batch.scan.shape[0]
     return dict(shortest=loss[:B], sampled=loss[B:], moves=paths.length - 1,
-                target=jnp.asarray(batch["path_len"]) - 1)
+                target=jnp.asarray(batch.path_len) - 1)
 
   return run
 

@@ -287,11 +287,10 @@ def _train_holding(cfg, data, mesh, workdir, t_start, *, cache_dir, ckpt_every, 
 def final_results(cfg, ds, world, agents, state, data, fol_eval, workdir) -> dict:
   """Follower and speaker of the final state beside the random agent / trivial speaker, plus
   the creator's keep-weights against the synthetic world's landmark views, and plots."""
-  from cccjax import evaluate, text_metrics, train
-  from cccjax import plots
+  from cccjax import evaluate, models, plots, text_metrics
   s = cfg.s
   spk_eval = evaluate.make_speaker_eval(agents.speaker,
-                                        train.decode_limit(ds.splits["train"].tokens))
+                                        models.decode_limit(ds.splits["train"].tokens))
   train_texts = evaluate.split_texts(os.path.join(data["root"], "annotations", "R2R_train.json"))
   trivial = evaluate.most_frequent_instruction(train_texts)
   texts_of = functools.lru_cache(maxsize=None)(lambda split: evaluate.split_texts(

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 
 from cccjax import sim
 from cccjax.constants import LOW_STOP, NUM_VIEWS
+from cccjax.data.r2r import Batch
 from cccjax.models.follower import LOW_START, Follower, LowInput
 from cccjax.models.layers import argmax, categorical, save_random_bits, skip_step, step_keys
 from cccjax.models.sampler import PathSampler
@@ -96,10 +97,10 @@ def route_from_nodes(world: sim.World, scan, nodes, length, heading,
   return Route(*out)
 
 
-def route_of_batch(world: sim.World, batch: dict, scene: Scene | None = None) -> Route:
+def route_of_batch(world: sim.World, batch: Batch, scene: Scene | None = None) -> Route:
   """The route of each episode's ground-truth path."""
-  return route_from_nodes(world, batch["scan"], batch["path"], batch["path_len"],
-                          batch["heading"], scene)
+  return route_from_nodes(world, batch.scan, batch.path, batch.path_len,
+                          batch.heading, scene)
 
 
 def compact_path(nodes, valid):
@@ -137,7 +138,7 @@ def _entropy(logp, mask):
   return -jnp.sum(jnp.where(mask, jnp.exp(safe) * safe, 0.0), axis=-1)
 
 
-def follow(follower: Follower, params, world: sim.World, batch: dict, tokens, tok_mask, key,
+def follow(follower: Follower, params, world: sim.World, batch: Batch, tokens, tok_mask, key,
            mode: str, horizon: int, scene: Scene | None = None, env_mask=None,
            train: bool = True, python_loop: bool = False, early_exit: bool = True) -> Rollout:
   """Runs the follower on instructions `tokens` from each episode's start for `horizon` steps;
@@ -157,7 +158,7 @@ def _follow(follower, params, world, batch, tokens, tok_mask, key, mode, horizon
   stop = LOW_STOP if low else K
   enc_key, key = jax.random.split(key)
   ctx, ctx_mask, fstate = follower.encode(params, tokens, tok_mask, enc_key, train)
-  st0 = sim.reset(world, batch["scan"], batch["start"], batch["heading"], batch["goal"])
+  st0 = sim.reset(world, batch.scan, batch.start, batch.heading, batch.goal)
   B = st0.node.shape[0]
 
   def body(carry, keys):  # keys: (2,) this step's dropout and sampling keys
@@ -268,10 +269,10 @@ def moves_left(graphs, scan, start, steps: int, tol: float = 1e-3):
   return jax.lax.fori_loop(0, steps, relax, jnp.zeros((B, N), jnp.int32))
 
 
-def sample_paths(sampler: PathSampler, params, world: sim.World, batch: dict, key,
+def sample_paths(sampler: PathSampler, params, world: sim.World, batch: Batch, key,
                  train: bool = True, python_loop: bool = False,
                  early_exit: bool = True) -> SampledPaths:
-  """π_APS's paths from each episode's start and heading, of `batch["path_len"] - 1` moves (the
+  """π_APS's paths from each episode's start and heading, of `batch.path_len - 1` moves (the
   unlabeled sampler's lengths, REFERENCE B6): at each step the sampler picks among the
   neighbours that keep the path one the teacher walks (`teacher_extensions`), so a follower
   taught on the path is taught this very path, and from which a shortest path can still reach
@@ -280,9 +281,9 @@ def sample_paths(sampler: PathSampler, params, world: sim.World, batch: dict, ke
   with jax.named_scope("sample_paths"):
     g = world.graphs
     K = g.num_slots
-    target = jnp.asarray(batch["path_len"], jnp.int32) - 1
-    T = batch["path"].shape[1] - 1
-    st0 = sim.reset(world, batch["scan"], batch["start"], batch["heading"], batch["start"])
+    target = jnp.asarray(batch.path_len, jnp.int32) - 1
+    T = batch.path.shape[1] - 1
+    st0 = sim.reset(world, batch.scan, batch.start, batch.heading, batch.start)
     B = st0.node.shape[0]
     prefix0 = jnp.broadcast_to(st0.node[:, None], (B, T + 1))
     left = moves_left(g, st0.scan, st0.node, T)
@@ -320,18 +321,18 @@ def sample_paths(sampler: PathSampler, params, world: sim.World, batch: dict, ke
     return SampledPaths(nodes=nodes, length=length, logp=logp, mask=mask)
 
 
-def path_episodes(batch: dict, paths: SampledPaths) -> dict:
+def path_episodes(batch: Batch, paths: SampledPaths) -> Batch:
   """`batch`'s episodes with the sampled paths as their ground truth (goal: the path's end)."""
-  return dict(batch, path=paths.nodes, path_len=paths.length, goal=paths.nodes[
+  return batch._replace(path=paths.nodes, path_len=paths.length, goal=paths.nodes[
       jnp.arange(paths.nodes.shape[0]), paths.length - 1])
 
 
-def rollout_route(world: sim.World, batch: dict, ro: Rollout, max_len: int,
+def rollout_route(world: sim.World, batch: Batch, ro: Rollout, max_len: int,
                   scene: Scene | None = None) -> Route:
   """The route a follower took, for the speaker (duplicates from turns removed, cut at max_len)."""
   nodes, length = compact_path(ro.nodes.T, ro.valid.T)
-  return route_from_nodes(world, batch["scan"], nodes[:, :max_len],
-                          jnp.minimum(length, max_len), batch["heading"], scene)
+  return route_from_nodes(world, batch.scan, nodes[:, :max_len],
+                          jnp.minimum(length, max_len), batch.heading, scene)
 
 
 def pad_route(route: Route, length: int) -> Route:

@@ -14,6 +14,7 @@ import jax.numpy as jnp
 
 from cccjax import sim
 from cccjax.constants import LOW_FORWARD, LOW_RIGHT, LOW_STOP, NUM_HEADINGS
+from cccjax.data.r2r import Batch
 
 AGENTS = ("stop", "shortest", "random")
 RANDOM_HORIZON = 30  # M3DSim RandomAgent: at most 30 actions
@@ -67,9 +68,9 @@ def _random_policy(world):
   return policy
 
 
-def run_baseline(world: sim.World, batch: dict, agent: str, key) -> Walk:
+def run_baseline(world: sim.World, batch: Batch, agent: str, key) -> Walk:
   """Runs a baseline agent on a batch (dict from `Episodes.take`)."""
-  state = sim.reset(world, batch["scan"], batch["start"], batch["heading"], batch["goal"])
+  state = sim.reset(world, batch.scan, batch.start, batch.heading, batch.goal)
   B = state.node.shape[0]
   if agent == "stop":
     return walk(world, state, _stop_policy(world), (), key, 1, low_level=False)

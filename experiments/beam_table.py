@@ -17,8 +17,7 @@ import json
 import os
 import sys
 
-from cccjax import experiment
-from experiments import eval as eval_cli
+from cccjax import decoding, experiment
 from experiments.cli import DEFAULT_CACHE, UsageError, int_at_least
 
 
@@ -41,15 +40,15 @@ def rows_of_run(run: str, args) -> list[dict]:
                                                      args.checkpoint, cache_dir=args.cache_dir)
   from cccjax import sim
   world = sim.make_world(ds.graphs(), ds.features)
-  eps = eval_cli.first(ds.splits[args.split], args.episodes)
+  eps = decoding.first(ds.splits[args.split], args.episodes)
   if not eps.has_goal:
     raise UsageError(f"split {args.split!r} has no goals: nothing to score")
   name = os.path.basename(os.path.normpath(run))
   out = []
   for decode, widths in (("greedy", [1]), ("beam", args.widths), ("pragmatic", args.widths)):
     for w in widths:
-      ns = argparse.Namespace(decode=decode, beam=w, alpha=None, episodes=args.episodes)
-      summary, _, _ = eval_cli.decode_follower(ns, cfg, ds, agents, state, world, eps)
+      summary, _, _ = decoding.decode_follower(cfg, ds, agents, state, world, eps, decode, w,
+                                               alpha_episodes=args.episodes)
       row = dict(run=run, preset=name, decode=decode, beam=w if decode != "greedy" else None,
                  **{k: summary.get(k) for k in ("sr", "spl", "tl", "tl_traversal",
                                                 "spl_traversal", "oracle_sr", "alpha",

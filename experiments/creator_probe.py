@@ -47,7 +47,7 @@ class NudgedCreator:
 
 def term_weights(cfg) -> dict[str, float]:
   """aux name -> its weight in the loss, for the terms that depend on the counterfactual scene
-  (mirrors `train.make_loss`; `pushes` checks that these add up to the whole loss)."""
+  (mirrors `terms.make_loss`; `pushes` checks that these add up to the whole loss)."""
   m = cfg.method
   w_cyc = cfg.w_cycle * cfg.w_cf_task * float(m.cf_cycle)
   return {"cf_il": cfg.w_cf_task * cfg.il_weight, "cf_nll": cfg.w_cf_task, "cf_rl": cfg.w_cf_task,
@@ -60,7 +60,7 @@ def make_pushes(cfg, agents, world, route_len: int, batch_size: int):
   """-> (names_for(params, baselines, lab, unl, key) -> the weighted terms this method has,
   fn(params, baselines, lab, unl, key, names) -> (values (N,), pushes (N+1, B, T, 36))): the push
   of each term in `names`, then of the whole loss as the last row; `fn` is jitted once."""
-  from cccjax import train
+  from cccjax import terms
   if not cfg.method.counterfactual:
     raise UsageError(f"preset {cfg.preset!r} has no creator (method {cfg.method.name!r})")
   weights = term_weights(cfg)
@@ -68,7 +68,7 @@ def make_pushes(cfg, agents, world, route_len: int, batch_size: int):
 
   def aux_of(delta, params, baselines, lab, unl, key):
     ag = dataclasses.replace(agents, creator=NudgedCreator(agents.creator, delta))
-    loss, (aux, _) = train.make_loss(cfg, ag, cfg.method)(params, world, baselines, lab, unl, key)
+    loss, (aux, _) = terms.make_loss(cfg, ag, cfg.method)(params, world, baselines, lab, unl, key)
     return loss, aux
 
   def names_for(params, baselines, lab, unl, key):

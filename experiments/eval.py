@@ -36,7 +36,7 @@ import sys
 import jax
 import numpy as np
 
-from cccjax import beam, evaluate, experiment, metrics, sim, train, walkers
+from cccjax import decoding, evaluate, experiment, metrics, models, sim, walkers
 from cccjax.data import dataset as dataset_lib
 from cccjax.data.jsonio import write_json
 from experiments.cli import DEFAULT_CACHE, UsageError, int_at_least, unit_float
@@ -102,109 +102,6 @@ def run_agent(ds: dataset_lib.Dataset, split: str, agent: str, seed: int, out: s
   return metrics.summarize(per_episode_metrics(ds, split, walk.nodes, walk.valid))
 
 
-ALPHAS = tuple(round(a / 10, 1) for a in range(11))  # the grid α is chosen on
-
-
-def first(eps, n: int | None):
-  return eps if n is None or n >= len(eps) else eps.subset(np.arange(n))
-
-
-def timed_chunks(run, args, episodes, batch: int):
-  """`evaluate.collect` over the split, and (compile s, steady episodes/s): the first batch is
-  run once before the timed pass."""
-  import time
-  idx0, _ = next(evaluate.chunks(len(episodes), batch))
-  t = time.perf_counter()
-  jax.block_until_ready(run(*args, episodes.take(idx0)))
-  compile_s = time.perf_counter() - t
-  t = time.perf_counter()
-  out = evaluate.collect(run, episodes, batch, *args)
-  return out, compile_s, len(episodes) / (time.perf_counter() - t)
-
-
-def search_split(cfg, agents, state, world, eps, width: int, speaker: bool):
-  run = beam.make_beam_eval(agents.follower, agents.speaker, width, cfg.s.horizon)
-  sp = state.params["speaker"] if speaker else None
-  # Choice: the same number of rows per call at every width (the eval batch), one episode at least.
-  return timed_chunks(run, (state.params["follower"], sp, world), eps,
-                      max(1, cfg.s.eval_batch // width))
-
-
-def pick_rows(tree, pick):
-  r = np.arange(len(pick))
-  return jax.tree.map(lambda x: x[r, pick], tree)
-
-
-def choose_alpha(cfg, agents, state, world, seen, width: int) -> tuple[float, dict]:
-  """α of the best val_seen SR on the grid (the smallest on ties), and each α's SR."""
-  (c, per, f, s), _, _ = search_split(cfg, agents, state, world, seen, width, True)
-  srs = {a: float(pick_rows(per["success"], beam.choose(f, s, c.ok, a)).mean()) for a in ALPHAS}
-  return max(ALPHAS, key=lambda a: (srs[a], -a)), srs
-
-
-def traversals(ds, eps, c, pick):
-  """Each episode's physical traversal (node lists) and its length in metres."""
-  a = ds.arrays
-  nodes, lengths = [], []
-  for e in range(len(eps)):
-    s = int(eps.scan[e])
-    end = c.nodes[e, pick[e]][c.valid[e, pick[e]]][-1]
-    path, length = beam.traversal(a["dist"][s], a["next_hop"][s], a["nbr"][s], eps.start[e],
-                                  c.visited[e], c.visited_ok[e], end)
-    nodes.append(path)
-    lengths.append(length)
-  return nodes, np.asarray(lengths)
-
-
-def decode_follower(args, cfg, ds, agents, state, world, eps):
-  """(summary, or None without goals; the chosen routes; their physical traversals) as R2R
-  trajectories, for the decoding args.decode asks."""
-  has_goal = eps.has_goal
-  if args.decode == "greedy":
-    run = evaluate.make_follower_eval(agents.follower, cfg.s.horizon)
-    (per, nodes, views, valid), compile_s, rate = timed_chunks(
-        run, (state.params["follower"], world), eps, cfg.s.eval_batch)
-    h, e = evaluate.view_angles(views)
-    trajs = metrics.trajectories_from_rollout(ds.index, eps.scan, nodes, valid, h, e)
-    if not has_goal:
-      return None, trajs, trajs
-    summary = metrics.summarize(per)
-    summary.update(decode="greedy", tl_traversal=summary["tl"], spl_traversal=summary["spl"],
-                   compile_s=compile_s, episodes_per_s=rate)  # a greedy route is its traversal
-    return summary, trajs, trajs
-  pragmatic = args.decode == "pragmatic"
-  alpha, srs = (args.alpha if pragmatic else 0.0), None
-  if pragmatic and alpha is None:
-    alpha, srs = choose_alpha(cfg, agents, state, world, first(ds.splits["val_seen"],
-                                                                 args.episodes), args.beam)
-  (c, per, f, s), compile_s, rate = search_split(cfg, agents, state, world, eps, args.beam,
-                                                 pragmatic)
-  pick = beam.choose(f, s, c.ok, alpha)
-  h, e = evaluate.view_angles(pick_rows(c.views, pick))
-  trajs = metrics.trajectories_from_rollout(ds.index, eps.scan, pick_rows(c.nodes, pick),
-                                            pick_rows(c.valid, pick), h, e)
-  walks, walk_len = traversals(ds, eps, c, pick)
-  vps = lambda e_, nodes: [[ds.index.viewpoints[int(eps.scan[e_])][n], 0.0, 0.0] for n in nodes]
-  walk_trajs = [vps(i, w) for i, w in enumerate(walks)]
-  if not has_goal:
-    return None, trajs, walk_trajs
-  chosen = pick_rows(per, pick)
-  summary = metrics.summarize(chosen)
-  d = ds.arrays["dist"][eps.scan, eps.start, eps.goal]
-  summary.update(
-      decode=args.decode, beam=args.beam, alpha=alpha, compile_s=compile_s, episodes_per_s=rate,
-      tl_traversal=float(walk_len.mean()),
-      spl_traversal=float((chosen["success"] * d
-                           / np.maximum(np.maximum(walk_len, d), 1e-9)).mean()),
-      candidates=float(c.ok.sum(1).mean()),
-      oracle_sr=float(np.where(c.ok, per["success"], 0).max(1).mean()))
-  if pragmatic:  # the same search's follower-only choice, for comparison
-    summary["beam_sr"] = float(pick_rows(per["success"], beam.choose(f, s, c.ok, 0.0)).mean())
-  if srs is not None:
-    summary["val_seen_sr_by_alpha"] = {str(a): v for a, v in srs.items()}
-  return summary, trajs, walk_trajs
-
-
 def label_paths(args) -> None:
   """The augmentation file of --label-paths, checked as `run --aug` reads it before it is written."""
   from cccjax.data import r2r
@@ -217,7 +114,7 @@ def label_paths(args) -> None:
                            seed=args.seed, min_edges=cfg.path_min_edges,
                            max_edges=cfg.path_max_edges)
   # Choice: greedy instructions (deterministic; EnvDrop's file came from its speaker's decoding).
-  run = evaluate.make_speaker_eval(agents.speaker, train.decode_limit(ds.splits["train"].tokens))
+  run = evaluate.make_speaker_eval(agents.speaker, models.decode_limit(ds.splits["train"].tokens))
   records = []
   for idx, real in evaluate.chunks(len(paths), cfg.s.eval_batch):
     toks = jax.device_get(run(state.params["speaker"], world, paths.take(idx)))
@@ -242,8 +139,10 @@ def evaluate_run(args) -> dict | None:
   cfg, ds, agents, state, root = experiment.restore_run(args.run, splits, args.checkpoint,
                                                         args.data_dir, args.features, args.cache_dir)
   world = sim.make_world(ds.graphs(), ds.features)
-  eps = first(ds.splits[args.split], args.episodes)
-  summary, trajs, walk_trajs = decode_follower(args, cfg, ds, agents, state, world, eps)
+  eps = decoding.first(ds.splits[args.split], args.episodes)
+  summary, trajs, walk_trajs = decoding.decode_follower(cfg, ds, agents, state, world, eps,
+                                                        args.decode, args.beam, args.alpha,
+                                                        args.episodes)
   # The R2R format check (the test server's) before a file takes its name.
   check = lambda path: metrics.check_trajectory_file(path, eps, ds.index, nbr=ds.arrays["nbr"],
                                                      nbr_mask=ds.arrays["nbr_mask"])
@@ -256,7 +155,7 @@ def evaluate_run(args) -> dict | None:
     return None
   texts = evaluate.split_texts(os.path.join(root, "annotations", f"R2R_{args.split}.json"))
   scores, hyps = evaluate.evaluate_speaker(
-      evaluate.make_speaker_eval(agents.speaker, train.decode_limit(ds.splits["train"].tokens)),
+      evaluate.make_speaker_eval(agents.speaker, models.decode_limit(ds.splits["train"].tokens)),
       state.params["speaker"], world,
       eps, ds.vocab, cfg.s.eval_batch, texts)
   if args.captions_out:

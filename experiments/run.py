@@ -75,13 +75,13 @@ def train(args) -> None:
   data = experiment.resolve_data(args.data, args.data_dir, args.features, args.world_seed,
                                  cfg.s.world, args.cache_dir)
   if args.aug:
-    m = cfg.method
-    if m.cycle_u or m.bt or m.aps:
-      raise UsageError(f"--aug: preset {cfg.preset} draws its own unlabeled paths; --aug"
-                       " trains a base preset (e.g. sf_base) on the file's instructions")
     if not os.path.isfile(args.aug):
       raise UsageError(f"--aug {args.aug}: file not found")
-    cfg = dataclasses.replace(cfg, aug_labels=True)
+    from cccjax.config import ConfigError
+    try:
+      cfg = dataclasses.replace(cfg, aug_labels=True)
+    except ConfigError as e:
+      raise UsageError(f"--aug with preset {cfg.preset}: expected {e.expected}") from None
     data = dict(data, aug=os.path.abspath(args.aug))
   experiment.train_and_evaluate(cfg, data, args.workdir, cache_dir=args.cache_dir,
                                 ckpt_every=args.ckpt_every, progress=args.progress,

@@ -136,6 +136,60 @@ def smoke_step(tiny_world):
   return get
 
 
+# --- the tiny world placed as a run places it, and helpers of the files that train on it --------
+
+@pytest.fixture(scope="session")
+def placed_world(tiny_world):
+  """(dataset, world, unlabeled paths): the tiny world placed as a run places it (replicated over
+  a one-device mesh), so that the session's train steps (`smoke_step`) see the same input types
+  in every file."""
+  from cccjax import parallel, sim
+  from cccjax.data import r2r
+  ds = tiny_world
+  world = parallel.replicate(parallel.make_mesh(), sim.make_world(ds.graphs(), ds.features))
+  unl = r2r.sample_paths(ds.arrays, ds.index, ds.split_scans("train"), 32, seed=0)
+  return ds, world, unl
+
+
+def placed(batch):
+  from cccjax import parallel
+  return parallel.shard_batch(parallel.make_mesh(), batch)
+
+
+def batches(ds, unl, cfg, step):
+  """Step `step`'s labelled and unlabeled batches of cfg's sizes, placed."""
+  import numpy as np
+  tr = ds.splits["train"]
+  rng = np.random.default_rng(step)
+  return (placed(tr.take(rng.choice(len(tr), cfg.batch_size, replace=False))),
+          placed(unl.take(rng.choice(len(unl), cfg.s.unlabeled_batch, replace=False))))
+
+
+def finite(tree):
+  import jax
+  import numpy as np
+  return all(bool(np.isfinite(np.asarray(x)).all()) for x in jax.tree.leaves(tree))
+
+
+def bitwise(a, b):
+  import jax
+  import numpy as np
+  for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def follower_on_4_episodes(placed_world, follower):
+  """The smoke-scale follower of `follower`, its initial parameters, the world and 4 training
+  episodes."""
+  import jax
+  import numpy as np
+  from cccjax import config, train
+  ds, world, _ = placed_world
+  cfg = config.make_config(f"{follower}_base", "smoke")
+  fol = train.make_agents(cfg, len(ds.vocab), ds.feature_dim).follower
+  return fol, fol.init(jax.random.key(0)), world, ds.splits["train"].take(np.arange(4))
+
+
 @pytest.fixture(scope="module", autouse=True)
 def _release_memory():
   """What a file's tests leave is freed and the compiler's freed heap returned to the OS."""

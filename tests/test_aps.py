@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from cccjax import config, evaluate, losses, rollout, sim, train
+from cccjax import config, evaluate, losses, rollout, sim, terms, train
 from cccjax.data import r2r
 
 
@@ -33,12 +33,12 @@ def _draw(world, unl, n: int, seed: int = 1, **kw):
 def _check_paths(arrays, b, out) -> float:
   """Every sampled path is the teacher's walk to its end, from the episode's start, no longer
   than the episode's path; returns the fraction that reach its length."""
-  target = b["path_len"] - 1
+  target = b.path_len - 1
   moves = out.length - 1
-  assert (moves <= target).all() and (out.nodes[:, 0] == b["start"]).all()
+  assert (moves <= target).all() and (out.nodes[:, 0] == b.start).all()
   for i in range(len(moves)):
     nodes = [int(v) for v in out.nodes[i, :out.length[i]]]
-    assert nodes == _teacher_walk(arrays, int(b["scan"][i]), nodes[0], nodes[-1]), i
+    assert nodes == _teacher_walk(arrays, int(b.scan[i]), nodes[0], nodes[-1]), i
     assert (out.nodes[i, out.length[i]:] == nodes[-1]).all()  # padded with the last viewpoint
   np.testing.assert_array_equal(out.mask.sum(0), moves)
   assert (out.logp[~out.mask] == 0).all() and (out.logp[out.mask] <= 0).all()
@@ -107,7 +107,7 @@ def test_aps_gradient_routing(aps_setup):
   ds, world, cfg, agents, state, unl = aps_setup
   lab = ds.splits["train"].take(np.arange(cfg.batch_size))
   u = unl.take(np.arange(cfg.unlabeled_batch_size))
-  loss = train.make_loss(cfg, agents, cfg.method)
+  loss = terms.make_loss(cfg, agents, cfg.method)
 
   def peaks(name):
     g = jax.grad(lambda p: loss(p, world, state.baselines, lab, u, jax.random.key(1))[1][0][name])(
@@ -131,7 +131,7 @@ def test_aps_check_scores_sampled_and_shortest_paths(aps_setup):
   out = jax.device_get(check(state.params, world, b, jax.random.key(0)))
   assert all(np.isfinite(v).all() for v in out.values())
   assert (out["sampled"] > 0).all() and (out["shortest"] > 0).all()
-  np.testing.assert_array_equal(out["target"], b["path_len"] - 1)
+  np.testing.assert_array_equal(out["target"], b.path_len - 1)
   s = evaluate.aps_summary(out)
   assert s["full_length"] == 1.0 and s["gap"] == pytest.approx(
       float((out["sampled"] - out["shortest"]).mean()), rel=1e-5)

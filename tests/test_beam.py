@@ -51,7 +51,7 @@ def test_candidates_are_walks_scored_by_the_follower(setup):
   ds, world, b = setup
   agents, fp, sp = agents_for(ds, "sf_base")
   W = 4
-  c = jax.device_get(beam.search(agents.follower, fp, world, b, b["tokens"], b["tokens"] != PAD,
+  c = jax.device_get(beam.search(agents.follower, fp, world, b, b.tokens, b.tokens != PAD,
                                  W, H))
   g = jax.device_get(world.graphs)
   K = g.nbr.shape[-1]
@@ -64,17 +64,17 @@ def test_candidates_are_walks_scored_by_the_follower(setup):
   rows = [(e, j) for e in range(B) for j in range(C) if c.ok[e, j]]
   slots = np.full((len(rows), H + 1), K, np.int32)
   for i, (e, j) in enumerate(rows):
-    s, path = int(b["scan"][e]), c.nodes[e, j]
-    assert path[0] == b["start"][e] and c.valid[e, j].sum() == moves[e, j] + 1
+    s, path = int(b.scan[e]), c.nodes[e, j]
+    assert path[0] == b.start[e] and c.valid[e, j].sum() == moves[e, j] + 1
     for t in range(moves[e, j]):
       hit = np.flatnonzero((g.nbr[s, path[t]] == path[t + 1]) & g.nbr_mask[s, path[t]])
       assert hit.size == 1, "consecutive viewpoints of a candidate are graph neighbours"
       slots[i, t] = hit[0]
   pick = lambda x: jnp.asarray(np.stack([x[e] for e, _ in rows]))
-  sub = {k: pick(v) for k, v in b.items()}
+  sub = jax.tree.map(pick, b)
   f = agents.follower
-  ctx, cm, fs = f.encode(fp, sub["tokens"], sub["tokens"] != PAD)
-  st = sim.reset(world, sub["scan"], sub["start"], sub["heading"], sub["goal"])
+  ctx, cm, fs = f.encode(fp, sub.tokens, sub.tokens != PAD)
+  st = sim.reset(world, sub.scan, sub.start, sub.heading, sub.goal)
   total = np.zeros(len(rows))
   length = np.array([c.steps[e, j] for e, j in rows])
   for t in range(H):
@@ -99,10 +99,10 @@ def test_speaker_score_is_its_per_word_log_likelihood(setup):
   ds, world, b = setup
   agents, _, sp = agents_for(ds, "sf_base")
   spk = agents.speaker
-  B, P = b["path"].shape
+  B, P = b.path.shape
   T1 = P + 2  # routes padded past their end, as candidates are
-  nodes = np.concatenate([b["path"], np.repeat(b["path"][:, -1:], T1 - P, 1)], 1)
-  valid = np.arange(T1)[None] < b["path_len"][:, None]
+  nodes = np.concatenate([b.path, np.repeat(b.path[:, -1:], T1 - P, 1)], 1)
+  valid = np.arange(T1)[None] < b.path_len[:, None]
   ok = np.ones((B, 1), bool)
   c = beam.Candidates(nodes=jnp.asarray(nodes[:, None]), views=jnp.zeros((B, 1, T1), jnp.int32),
                       valid=jnp.asarray(valid[:, None]), logp=jnp.zeros((B, 1)),
@@ -111,7 +111,7 @@ def test_speaker_score_is_its_per_word_log_likelihood(setup):
   got = beam.speaker_logp(spk, sp, world, b, c, T1)[:, 0]
   route = rollout.route_of_batch(world, b)
   mem, mm = spk.encode(sp, route.pano, route.act, route.mask)
-  lp, lm = spk.teacher_force(sp, mem, mm, b["tokens"], b["tokens"] != PAD)
+  lp, lm = spk.teacher_force(sp, mem, mm, b.tokens, b.tokens != PAD)
   np.testing.assert_allclose(got, losses.mean_logp(lp, lm), rtol=1e-5, atol=1e-6)
 
 
@@ -129,15 +129,15 @@ def test_traversal_is_a_walk_through_every_visit_to_the_end(setup):
   a = ds.arrays
   agents, fp, _ = agents_for(ds, "sf_base")
   W = 3
-  c = jax.device_get(beam.search(agents.follower, fp, world, b, b["tokens"], b["tokens"] != PAD,
+  c = jax.device_get(beam.search(agents.follower, fp, world, b, b.tokens, b.tokens != PAD,
                                  W, H))
-  for e in range(len(b["scan"])):
-    s = int(b["scan"][e])
+  for e in range(len(b.scan)):
+    s = int(b.scan[e])
     j = int(np.argmax(c.ok[e]))  # the first candidate
     end = int(c.nodes[e, j][c.valid[e, j]][-1])
-    path, length = beam.traversal(a["dist"][s], a["next_hop"][s], a["nbr"][s], b["start"][e],
+    path, length = beam.traversal(a["dist"][s], a["next_hop"][s], a["nbr"][s], b.start[e],
                                   c.visited[e], c.visited_ok[e], end)
-    assert path[0] == b["start"][e] and path[-1] == end
+    assert path[0] == b.start[e] and path[-1] == end
     steps = list(zip(path[:-1], path[1:]))
     assert all(v in a["nbr"][s, u][a["nbr_mask"][s, u]] for u, v in steps)
     np.testing.assert_allclose(length, sum(a["dist"][s, u, v] for u, v in steps), rtol=1e-5)

@@ -139,9 +139,9 @@ def test_train_truncation_is_counted(r2r_episodes):
   e = r2r_episodes("train")
   assert 60 <= e.num_truncated <= 100  # REFERENCE C4: about 80
   # The speaker's decoding limit holds every instruction as loaded (the cut ones fill it).
-  from cccjax import train
+  from cccjax import models
   lengths = (e.tokens != PAD).sum(1)
-  assert train.decode_limit(e.tokens) == lengths.max() == 80
+  assert models.decode_limit(e.tokens) == lengths.max() == 80
   assert (lengths == 80).sum() >= e.num_truncated
 
 

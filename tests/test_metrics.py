@@ -373,21 +373,21 @@ def test_trajectories_from_rollout_round_trip(tiny, tmp_path):
   arrays, index, eps = tiny
   b = eps.take(np.arange(len(eps)))
   T1 = 8
-  nodes = np.repeat(b["path"][:, :1], T1, axis=1)  # stay at the start, then follow the gt path
+  nodes = np.repeat(b.path[:, :1], T1, axis=1)  # stay at the start, then follow the gt path
   valid = np.zeros((len(eps), T1), bool)
   for e in range(len(eps)):
-    L = int(b["path_len"][e])
-    nodes[e, 1:L + 1] = b["path"][e, :L]
-    nodes[e, L + 1:] = b["path"][e, L - 1]
+    L = int(b.path_len[e])
+    nodes[e, 1:L + 1] = b.path[e, :L]
+    nodes[e, L + 1:] = b.path[e, L - 1]
     valid[e, :L + 1] = True
-  trajs = metrics.trajectories_from_rollout(index, b["scan"], nodes, valid)
-  assert [len(t) for t in trajs] == list(b["path_len"] + 1)
+  trajs = metrics.trajectories_from_rollout(index, b.scan, nodes, valid)
+  assert [len(t) for t in trajs] == list(b.path_len + 1)
   path = tmp_path / "rollout.json"
   metrics.write_trajectories(str(path), eps.instr_ids, trajs)
   per, summ = metrics.score_trajectory_file(str(path), eps, index, arrays["dist"],
                                             nbr=arrays["nbr"], nbr_mask=arrays["nbr_mask"])
   assert summ["sr"] == 1.0 and summ["ndtw"] == pytest.approx(1.0)
-  np.testing.assert_array_equal(per["steps"], b["path_len"])  # one turn in place counts
+  np.testing.assert_array_equal(per["steps"], b.path_len)  # one turn in place counts
 
 
 def test_a_file_failing_the_format_check_is_never_written(tiny, tmp_path):
@@ -415,15 +415,15 @@ def test_a_file_failing_the_format_check_is_never_written(tiny, tmp_path):
 
 def _gt_batch(eps, idx, T1=8):
   b = eps.take(idx)
-  P = b["path"].shape[1]
-  nodes = np.concatenate([b["path"], np.repeat(b["path"][:, -1:], T1 - P, 1)], 1)
-  valid = np.arange(T1)[None] < b["path_len"][:, None]
+  P = b.path.shape[1]
+  nodes = np.concatenate([b.path, np.repeat(b.path[:, -1:], T1 - P, 1)], 1)
+  valid = np.arange(T1)[None] < b.path_len[:, None]
   return b, nodes, valid
 
 
 def _metrics_of(dist, b, nodes, valid):
-  out = jax.jit(metrics.navigation_metrics)(dist, b["scan"], nodes, valid, b["start"], b["goal"],
-                                            b["path"], b["path_len"])
+  out = jax.jit(metrics.navigation_metrics)(dist, b.scan, nodes, valid, b.start, b.goal,
+                                            b.path, b.path_len)
   return {k: np.asarray(v) for k, v in out.items()}
 
 

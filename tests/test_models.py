@@ -7,7 +7,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import bitwise, users_compile
 
+from cccjax import config, models, train
 from cccjax.constants import ANGLE_DIM, EOS, NUM_LOW_ACTIONS, NUM_VIEWS, PAD, UNK
 from cccjax.models import (LowInput, PanoInput, make_creator, make_discriminator, make_follower,
                            make_speaker, mix, model_config, rebuild_action, record_action)
@@ -541,7 +543,7 @@ def test_score_is_the_sampling_policys_log_probability():
   assert not np.allclose(np.asarray(other), np.asarray(dec.logp), atol=1e-3)
 
   # Decoded as rows 2.. of a teacher-forced batch that scores two ground-truth instructions first
-  # (train.make_loss's single pass): the same log-probs there.
+  # (terms.make_loss's single pass): the same log-probs there.
   def merged(p):
     mem, mm = s.encode(p, pano, act, rm, key(1), True)
     dec = s.sample(p, mem, mm, key(7), LMAX, train=True, first_row=2)
@@ -786,3 +788,55 @@ def test_discriminator_reads_only_action_geometry(feat_dim):
   assert np.all(g_act[..., :feat_dim] == 0.0)
   assert np.abs(g_act[..., feat_dim:]).max() > 0
   assert np.abs(g_pano).max() > 0
+
+
+# --- the speaker of the tiny world: decoding limits and early exit ---------------------------
+
+@pytest.mark.slow  # the speaker of the tiny world compiles under grad
+def test_decode_early_exit_changes_nothing(placed_world):
+  ds, _, _ = placed_world
+  cfg = config.make_config("sf_base", "smoke")
+  spk = train.make_agents(cfg, len(ds.vocab), ds.feature_dim).speaker
+  params = spk.init(jax.random.key(0))
+  # EOS made likely, so that every row ends well before the limit and the skip is taken.
+  bias = params["params"]["proj"]["bias"]
+  params["params"]["proj"]["bias"] = bias.at[EOS].add(4.0)
+  D = ds.feature_dim + ANGLE_DIM
+  pano = jax.random.normal(jax.random.key(1), (3, 4, 36, D))
+  act = jax.random.normal(jax.random.key(2), (3, 4, D))
+  mask = jnp.arange(4)[None] < jnp.array([[4], [2], [3]])
+
+  def run(params, early_exit):
+    mem, mm = spk.encode(params, pano, act, mask, jax.random.key(3), True)
+    dec = spk.decode(params, mem, mm, jax.random.key(4), 60, greedy=False, train=True,
+                     early_exit=early_exit)
+    return jnp.sum(dec.logp), dec
+
+  grad = jax.jit(jax.grad(run, has_aux=True), static_argnums=1,
+                 compiler_options=users_compile())
+  (g_skip, d_skip), (g_full, d_full) = grad(params, True), grad(params, False)
+  assert not np.asarray(d_full.mask[:, -10:]).any()  # every row ended 10 steps before the limit
+  bitwise(d_skip, d_full)
+  bitwise(g_skip, g_full)
+
+
+@pytest.mark.slow
+def test_a_sampled_instruction_can_be_as_long_as_the_longest_training_one(placed_world):
+  """The decoding limit is the instruction arrays' width: every training instruction of the
+  world fits (R2R's: test_data), and a speaker that never emits EOS fills it."""
+  ds, _, _ = placed_world
+  tokens = ds.splits["train"].tokens
+  limit = models.decode_limit(tokens)
+  assert limit >= int((tokens != PAD).sum(1).max())
+  cfg = config.make_config("sf_ccc", "smoke")
+  spk = train.make_agents(cfg, len(ds.vocab), ds.feature_dim).speaker
+  params = spk.init(jax.random.key(0))
+  bias = params["params"]["proj"]["bias"]
+  params["params"]["proj"]["bias"] = bias.at[EOS].add(-1e4)  # EOS never sampled
+  D = ds.feature_dim + ANGLE_DIM
+  pano = jax.random.normal(jax.random.key(1), (2, 4, 36, D))
+  act = jax.random.normal(jax.random.key(2), (2, 4, D))
+  mask = jnp.ones((2, 4), bool)
+  dec = jax.jit(lambda p: spk.sample(p, *spk.encode(p, pano, act, mask, jax.random.key(3), True),
+                                     jax.random.key(4), limit, train=True))(params)
+  np.testing.assert_array_equal(np.asarray(dec.tok_mask.sum(1)), [limit, limit])

@@ -14,7 +14,7 @@ import time
 import numpy as np
 import pytest
 
-from cccjax import rundir
+from cccjax import decoding, rundir
 from cccjax.errors import UsageError
 from experiments import eval as eval_cli
 from experiments import run as run_cli
@@ -204,7 +204,7 @@ def test_eval_pragmatic_writes_routes_and_traversals_that_score_as_reported(unin
   assert rc == 0
   m = json.loads(met.read_text())
   assert m["decode"] == "pragmatic" and m["beam"] == 3 and 0 <= m["alpha"] <= 1
-  assert set(m["val_seen_sr_by_alpha"]) == {str(a) for a in eval_cli.ALPHAS}
+  assert set(m["val_seen_sr_by_alpha"]) == {str(a) for a in decoding.ALPHAS}
   assert m["sr"] <= m["oracle_sr"] + 1e-6 and m["tl_traversal"] >= m["tl"] - 1e-4
   data_dir = json.loads((ref / "config.json").read_text())["data"]["root"]
   for path, tl in ((out, m["tl"]), (walk, m["tl_traversal"])):
@@ -298,7 +298,7 @@ def test_creator_probe_splits_the_push_on_lambda_by_term(uninterrupted, tmp_path
   # sf_ccc: the task and cycle terms on the counterfactual scene, L_l2 and L_adv all reach λ.
   assert {"cf_il", "cf_nll", "cf_cyc_a_follower", "cf_cyc_a_speaker", "cf_cyc_x_follower",
           "cf_cyc_x_speaker", "creator_l2", "creator_adv", "loss"} <= set(r["pushes"])
-  # The weights mirror train.make_loss: the weighted terms add up to the whole loss's push.
+  # The weights mirror terms.make_loss: the weighted terms add up to the whole loss's push.
   assert r["scale"] > 0 and r["residual"] <= 1e-4 * r["scale"]
   assert r["pushes"]["creator_l2"]["mean"] < 0  # L_l2 only ever asks to replace
   assert r["pushes"]["cf_il"]["landmark"] is not None and 0 <= r["pushes"]["cf_il"]["auc"] <= 1

@@ -100,15 +100,15 @@ def test_step_and_reward_semantics(r2r_world, r2r_episodes):
   b = e.take(np.arange(8))
   world = r2r_world
   K = world.graphs.num_slots
-  st = sim.reset(world, b["scan"], b["start"], b["heading"], b["goal"])
+  st = sim.reset(world, b.scan, b.start, b.heading, b.goal)
   teach = sim.teacher_action(world, st)
   nxt = sim.step(world, st, teach)
-  assert (np.asarray(nxt.node) == b["path"][:, 1]).all()  # val_seen paths are shortest paths
+  assert (np.asarray(nxt.node) == b.path[:, 1]).all()  # val_seen paths are shortest paths
   np.testing.assert_array_equal(sim.reward(world, st, nxt, teach), 1.0)
   # A padded (invalid) slot does not move; STOP ends; a stopped agent never moves again.
   bad = jnp.full((8,), K - 1)
   assert (np.asarray(sim.step(world, st, bad).node)[~np.asarray(world.graphs.nbr_mask[st.scan, st.node, K - 1])]
-          == b["start"][~np.asarray(world.graphs.nbr_mask[st.scan, st.node, K - 1])]).all()
+          == b.start[~np.asarray(world.graphs.nbr_mask[st.scan, st.node, K - 1])]).all()
   stopped = sim.step(world, st, jnp.full((8,), K))
   r = sim.reward(world, st, stopped, jnp.full((8,), K))
   np.testing.assert_array_equal(r, -2.0)  # start is > 3 m from the goal on these paths
@@ -124,7 +124,7 @@ def test_trace_once_for_mixed_scan_batches(r2r_world, r2r_episodes):
   @jax.jit
   def run(world, batch):
     traces.append(1)
-    st = sim.reset(world, batch["scan"], batch["start"], batch["heading"], batch["goal"])
+    st = sim.reset(world, batch.scan, batch.start, batch.heading, batch.goal)
     def body(st, _):
       a = sim.teacher_action(world, st)
       obs = sim.observe(world, st)
@@ -134,9 +134,9 @@ def test_trace_once_for_mixed_scan_batches(r2r_world, r2r_episodes):
   rng = np.random.default_rng(0)
   for _ in range(4):
     batch = e.take(rng.choice(len(e), 64, replace=False))
-    assert len(set(batch["scan"].tolist())) > 3
+    assert len(set(batch.scan.tolist())) > 3
     final, _ = run(r2r_world, batch)
-    assert (np.asarray(final.node) == batch["goal"]).all()
+    assert (np.asarray(final.node) == batch.goal).all()
   assert len(traces) == 1
 
 
@@ -146,12 +146,12 @@ def test_shortest_agent_is_perfect(r2r_world, r2r_episodes, split):
   b = e.take(np.arange(len(e)))
   w = jax.device_get(walkers.run_baseline_jit(r2r_world, b, "shortest", jax.random.key(0)))
   dist = np.asarray(r2r_world.graphs.dist)
-  ne = dist[b["scan"], w.final.node, b["goal"]]
+  ne = dist[b.scan, w.final.node, b.goal]
   assert (ne == 0).all() and w.final.stopped.all()
   tl = np.zeros(len(e))
   for k in range(w.nodes.shape[1] - 1):
-    tl += dist[b["scan"], w.nodes[:, k], w.nodes[:, k + 1]] * w.valid[:, k + 1]
-  np.testing.assert_allclose(tl, dist[b["scan"], b["start"], b["goal"]], rtol=1e-5)
+    tl += dist[b.scan, w.nodes[:, k], w.nodes[:, k + 1]] * w.valid[:, k + 1]
+  np.testing.assert_allclose(tl, dist[b.scan, b.start, b.goal], rtol=1e-5)
 
 
 def test_low_level_teacher_reaches_goals(r2r_world, r2r_episodes):
@@ -163,14 +163,14 @@ def test_low_level_teacher_reaches_goals(r2r_world, r2r_episodes):
   policy = lambda c, st, k: (c, sim.teacher_action_low(world, st))
   w = jax.device_get(jax.jit(lambda st: walkers.walk(
       world, st, policy, (), jax.random.key(0), 80, True))(
-          sim.reset(world, b["scan"], b["start"], b["heading"], b["goal"])))
+          sim.reset(world, b.scan, b.start, b.heading, b.goal)))
   dist = np.asarray(world.graphs.dist)
-  reached = dist[b["scan"], w.final.node, b["goal"]] == 0
+  reached = dist[b.scan, w.final.node, b.goal] == 0
   assert reached.mean() > 0.98
   assert (reached == w.final.stopped).all()  # it stops only at the goal
   # Every failure: at some step the teacher said forward and the agent left the shortest path.
   for i in np.flatnonzero(~reached):
-    off_path = [dist[b["scan"][i], u, b["goal"][i]] >= dist[b["scan"][i], v, b["goal"][i]]
+    off_path = [dist[b.scan[i], u, b.goal[i]] >= dist[b.scan[i], v, b.goal[i]]
                 for u, v in zip(w.nodes[i, 1:], w.nodes[i, :-1]) if u != v]
     assert any(off_path), e.instr_ids[i]
   print(f"low-level teacher: {int((~reached).sum())} of {len(e)} val_unseen episodes unreachable")
@@ -179,7 +179,7 @@ def test_low_level_teacher_reaches_goals(r2r_world, r2r_episodes):
 def test_per_episode_vmap_equals_batched(r2r_world, r2r_episodes):
   e = r2r_episodes("val_seen")
   b = e.take(np.arange(0, 400, 50))
-  st = sim.reset(r2r_world, b["scan"], b["start"], b["heading"], b["goal"])
+  st = sim.reset(r2r_world, b.scan, b.start, b.heading, b.goal)
   for fn in (sim.observe, sim.observe_low, sim.teacher_action, sim.teacher_action_low):
     batched = fn(r2r_world, st)
     mapped = jax.vmap(fn, in_axes=(None, 0))(r2r_world, st)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import warnings
-from typing import Mapping, Sequence
+from typing import Mapping, NamedTuple, Sequence
 
 import numpy as np
 
@@ -19,6 +19,18 @@ from cccjax.data.graphs import GraphError, GraphIndex
 from cccjax.data.jsonio import read_json
 from cccjax.data.vocab import Vocab, split_sentence
 
+
+
+class Batch(NamedTuple):
+  """A batch of episodes as the simulator and the agents take it (`Episodes.take`): numpy on the
+  host, device arrays inside jit. The fields in name order, as a dict's pytree had them."""
+  goal: np.ndarray  # (B,) int32
+  heading: np.ndarray  # (B,) float32 start heading, radians
+  path: np.ndarray  # (B, P) int32 ground-truth path, padded with its last node
+  path_len: np.ndarray  # (B,) int32 viewpoints on the path
+  scan: np.ndarray  # (B,) int32
+  start: np.ndarray  # (B,) int32
+  tokens: np.ndarray  # (B, L) int32 [BOS] words [EOS] PAD...
 
 
 class EpisodeError(ValueError):
@@ -46,14 +58,12 @@ class Episodes:
     """The episodes at `idx`, as a split of their own."""
     idx = np.asarray(idx)
     return dataclasses.replace(self, instr_ids=tuple(self.instr_ids[i] for i in idx),
-                               **{k: v[idx] for k, v in self.take(idx).items()})
+                               **self.take(idx)._asdict())
 
-  def take(self, idx) -> dict[str, np.ndarray]:
-    """A batch as a dict of arrays (what the simulator and agents take)."""
+  def take(self, idx) -> Batch:
+    """The episodes at `idx` as a batch."""
     idx = np.asarray(idx)
-    return dict(scan=self.scan[idx], start=self.start[idx], heading=self.heading[idx],
-                goal=self.goal[idx], path=self.path[idx], path_len=self.path_len[idx],
-                tokens=self.tokens[idx])
+    return Batch(**{f: getattr(self, f)[idx] for f in Batch._fields})
 
 
 def _fail(path, record, field, why):

@@ -112,6 +112,13 @@ def _init_all(module: SpeakerModule, pano, act, route_mask, tokens, tok_mask):
   return module.teacher_force(memory, mem_mask, tokens, tok_mask)
 
 
+def decode_limit(tokens) -> int:
+  """The speaker's decoding limit (tokens, BOS and EOS included): the width of the data's
+  instruction arrays, which the loader sets to the longest instruction it keeps (MAX_INSTR_LEN,
+  R2R's cut), so that a sampled or greedy instruction can be as long as any training one."""
+  return tokens.shape[-1]
+
+
 def banned_tokens(vocab: int, bos: int) -> jax.Array:
   """(V,) bool: the tokens decoding never emits. UNK as in EnvDrop. Choice (paper silent): PAD
   and BOS too, so that tok_mask is exactly "not PAD" and BOS appears only first."""

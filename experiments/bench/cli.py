@@ -35,10 +35,10 @@ val_unseen graphs, with random float16 features of --eval_feature_dim dims. Simu
 walking panoramic episodes (observe + teacher + step) on the same graphs.
 
 --profile writes a `jax.profiler` trace of a few steps of one configuration and a plain-text
-breakdown of its step: each piece of the loss (routes, creator, rollouts, speaker teacher forcing
-and decoding, ...) jitted alone, forward and forward + backward, at the shapes the step uses, plus
-the optimizer; and, with --profile_parts ... methods, the full step with the method's terms one
-at a time.
+breakdown of its step: the trace's time by model, by loss term and by kind of op; the library's
+loss with its terms added one at a time (`cccjax.terms`), forward and forward + backward, at the
+shapes the step uses, plus the optimizer; and, with --profile_parts ... methods, the full step of
+each method that switches on one more of the preset's flags.
 
 Writes bench.json (every row, with the machine) and bench.md (the tables) to --out.
 """
@@ -88,12 +88,12 @@ def parse_args(argv):
   p.add_argument("--sim_feature_dims", nargs="+", type=int, default=[0, 2048])
   p.add_argument("--profile", action="store_true", help="profile one configuration instead")
   p.add_argument("--profile_config", default="sf_ccc:cpu:32", metavar="PRESET:SCALE:BATCH")
-  p.add_argument("--profile_parts", nargs="+", choices=("trace", "pieces", "methods"),
-                 default=["trace", "pieces"],
-                 help="trace: the full step under jax.profiler, read back; pieces: each piece of the"
-                      " loss jitted alone; methods: the full step with the method's terms one at a"
-                      " time")
-  p.add_argument("--repeats", type=int, default=5, help="timed repeats of each profiled piece")
+  p.add_argument("--profile_parts", nargs="+", choices=("trace", "terms", "methods"),
+                 default=["trace", "terms"],
+                 help="trace: the full step under jax.profiler, read back; terms: the loss with its"
+                      " terms added one at a time, jitted alone; methods: the full step with the"
+                      " method's flags one at a time")
+  p.add_argument("--repeats", type=int, default=5, help="timed repeats of each profiled program")
   p.add_argument("--note", default="", help="a sentence for the tables, e.g. about machine load")
   p.add_argument("--append", action="store_true",
                  help="keep the rows of an earlier bench.json in --out (a re-measured configuration"

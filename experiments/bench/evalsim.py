@@ -67,7 +67,7 @@ def bench_sim(data_dir: str, feature_dim: int, batch: int, steps: int, cache_dir
 
   @jax.jit
   def episode(world, b):
-    st = sim.reset(world, b["scan"], b["start"], b["heading"], b["goal"])
+    st = sim.reset(world, b.scan, b.start, b.heading, b.goal)
 
     def body(st, _):
       obs = sim.observe(world, st)

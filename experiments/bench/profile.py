@@ -1,4 +1,4 @@
-"""Where one step's time goes: the loss's pieces jitted alone, the methods, a trace's breakdown."""
+"""Where one step's time goes: the loss's terms added one at a time, the methods, a trace's breakdown."""
 
 from __future__ import annotations
 
@@ -88,6 +88,14 @@ KINDS = (
 )
 
 
+def _term(op_name: str) -> str:
+  """The loss term whose scope (terms.make_loss) holds an op, or the rest of the step."""
+  import re
+  from cccjax import terms
+  m = re.search(r"(?:^|[/(])(" + "|".join(terms.TERMS) + r")(?=[/)]|$)", op_name)
+  return m.group(1) if m else "outside the terms (optimizer, baselines)"
+
+
 def _category(op_name: str) -> str:
   for name, keys in CATEGORIES:
     if any(k in op_name for k in keys):
@@ -124,13 +132,14 @@ def trace_breakdown(trace_dir: str, hlo_text: str, steps: int) -> dict:
       by_thread_all.append(e)
   # Self time per event (children subtracted). An executor's own time (dispatching the ops of a
   # loop body or a program) is shared among the ops it ran, by count: it is per-op overhead.
-  cats, kinds, dirs, ops = (collections.Counter() for _ in range(4))
+  cats, kinds, dirs, ops, by_term = (collections.Counter() for _ in range(5))
   label = lambda n: n[5:] if n.startswith("end: ") else n
 
   def bill(name, ms, overhead=False):
     op = names.get(name)
     cat = "unnamed" if op is None else _category(op)
     cats[cat] += ms
+    by_term["unnamed" if op is None else _term(op)] += ms
     kinds["dispatch overhead" if overhead else _kind(name, op or "")] += ms
     dirs["dispatch overhead" if overhead else
          "backward" if op and "transpose(" in op else "forward"] += ms
@@ -161,132 +170,49 @@ def trace_breakdown(trace_dir: str, hlo_text: str, steps: int) -> dict:
       children = [c for c in children if c in names] or ["(none)"]
       for c in children:
         bill(c, ms / len(children), overhead=True)
-  return dict(categories=dict(cats.most_common()), kinds=dict(kinds.most_common()),
+  return dict(categories=dict(cats.most_common()), terms=dict(by_term.most_common()),
+              kinds=dict(kinds.most_common()),
               directions=dict(dirs.most_common()),
               top_ops=[dict(op=n, op_name=o, ms=t) for (n, o), t in ops.most_common(25)],
               busy_ms=sum(cats.values()), ops_per_step=sum(
                   1 for e in by_thread_all if not e["name"].startswith(("end: ", "Thunk"))) / steps)
 
 
-def profile_pieces(s: dict, repeats: int) -> list[dict]:
-  """The step's pieces at the shapes `train.make_loss` uses (per-environment pieces vmapped over
-  the E environments and their keys, where `train.make_loss` now folds the environments into one
-  batch: under the vmap the rollouts' early exit runs as a select), each jitted and timed alone.
-  They are re-built here from the same library calls: their sum approximates, but is not, the
-  fused step; the trace of the full step (`--profile_parts trace`) is the measurement."""
+def profile_terms(s: dict, repeats: int) -> list[dict]:
+  """The loss of the preset's method with its terms (`terms.terms_of`) added one at a time, each
+  prefix the library's own loss (`terms.make_loss(..., terms=prefix)`) jitted alone at the step's
+  shapes: a term's cost is its row's increment over the row above (a pass that several terms
+  share is billed to the first that needs it). Then the optimizer update of every agent."""
   import jax
   import jax.numpy as jnp
   import optax
-  from cccjax import losses, rollout, train
-  from cccjax.constants import PAD
+  from cccjax import terms, train
   cfg, world, agents, state = s["cfg"], s["world"], s["agents"], s["state"]
-  fol, spk, cre, dis = agents.follower, agents.speaker, agents.creator, agents.discriminator
-  method, sc = cfg.method, cfg.s
-  lab = {k: jnp.asarray(v) for k, v in s["lab"].items()}
-  unl = {k: jnp.asarray(v) for k, v in s["unl"].items()}
-  params = state.params
-  X, Xm = lab["tokens"], lab["tokens"] != PAD
-  B, F = X.shape[0], world.feature_dim
+  lab = jax.tree.map(jnp.asarray, s["lab"])
+  unl = jax.tree.map(jnp.asarray, s["unl"])
   key = jax.random.key(1, impl=cfg.prng_impl)
-  th = sc.low_teacher_horizon if fol.low_level else None
-  route = jax.jit(rollout.route_of_batch)(world, lab)
-  P = route.mask.shape[1]
-  E = 2 if method.counterfactual else 1
-  # A counterfactual scene of the right shape (the creator's own output is not needed for timing).
-  scenes = [rollout.empty_scene(B, P, F)]
-  if E == 2:
-    scenes.append(rollout.Scene(route.nodes, route.pano[..., :F][::-1], route.mask))
-  scenes = jax.tree.map(lambda *x: jnp.stack(x), *scenes)
-  keys = jax.random.split(key, E)
-  per_env = lambda f: jax.vmap(f, in_axes=(None, 0, 0))  # f(params, scene, key), over envs
+  names = terms.terms_of(cfg, cfg.method)
   rows = []
-  add = lambda name, fn, args, argnums=(0,): rows.append(
-      _timed_piece(name, fn, args, argnums, repeats))
-
-  add("ground-truth route (observe along the path)",
-      lambda w: _scalar(rollout.route_of_batch(w, lab)), (world,), ())
-  if method.counterfactual:
-    def creator(pc, pd):
-      ref = route.pano[jax.random.permutation(key, B)] if method.use_reference else None
-      cf_pano, lam = cre.create(pc, route.pano, route.act, route.mask, ref, X, Xm, key, True)
-      cf_act = cre.rebuild_action(cf_pano, route.act, route.act_view)
-      d = lambda p, v, a: dis.logits(p, v, a, route.mask, X, Xm, key, True).sum()
-      sg = jax.lax.stop_gradient
-      return (losses.creator_l2(lam, route.mask).sum() + d(pd, route.pano, route.act)
-              + d(pd, sg(cf_pano), sg(cf_act)) + d(sg(pd), cf_pano, cf_act))
-    add("creator + discriminator x3", creator, (params["creator"], params["discriminator"]),
-        (0, 1))
-  add("[E] route in the environment's scene",
-      lambda sc_: _scalar(jax.vmap(lambda x: rollout.route_of_batch(world, lab, x))(sc_)),
-      (scenes,), ())
-
-  def sample(p, sc_, k):
-    return rollout.follow(fol, p, world, lab, X, Xm, k, "sample", sc.horizon, sc_)
-  if cfg.rl or method.cycle_x:
-    add(f"[E] follower sampled rollout (B={B}, {sc.horizon} steps)",
-        lambda p, sc_: jnp.sum(per_env(sample)(p, sc_, keys).logp), (params["follower"], scenes))
-  routes_n = 1
-  if method.cycle_x:
-    routes_n = 2
-    ro_s = jax.jit(per_env(sample))(params["follower"], scenes, keys)
-    add("[E] sampled path -> route", lambda r: _scalar(jax.vmap(
-        lambda ro, x: rollout.rollout_route(world, lab, ro, sc.route_len, x))(r, scenes)),
-        (ro_s,), ())
-  T = max(P, sc.route_len if method.cycle_x else 0)
-  r2 = train._cat([rollout.pad_route(route, T)] * routes_n)
-  Xn, Xmn = train._cat([X] * routes_n), train._cat([Xm] * routes_n)
-
-  def speaker_tf(p, k):
-    mem, mm = spk.encode(p, r2.pano, r2.act, r2.mask, k, True)
-    lp, lm = spk.teacher_force(p, mem, mm, Xn, Xmn, jax.random.fold_in(k, 1), True)
-    return losses.speaker_nll(lp, lm)
-  add(f"[E] speaker encode + teacher forcing (B={routes_n * B}, L={X.shape[1]})",
-      lambda p: jax.vmap(speaker_tf, in_axes=(None, 0))(p, keys).sum(), (params["speaker"],))
-  if method.cycle_a:
-    mem, mm = jax.jit(lambda p: spk.encode(p, route.pano, route.act, route.mask, key, True))(
-        params["speaker"])
-
-    def decode(p, k):  # the sample (no gradient) and its teacher-forced score
-      dec = train._sample(spk, p, mem, mm, k, train.decode_limit(X))
-      return jnp.sum(spk.score(p, mem, mm, dec, k, train=True))
-    add(f"[E] speaker sampled decoding + scoring (B={B}, {train.decode_limit(X) - 1} steps)",
-        lambda p: jax.vmap(decode, in_axes=(None, 0))(p, keys).sum(), (params["speaker"],))
-  nt = 2 if method.cycle_a else 1
-  toks = train._cat([X] * nt)
-  labn = train._cat([lab] * nt)
-  horizon = th or P
-
-  def teacher(p, sc_, k):
-    ro = rollout.follow(fol, p, world, labn, toks, toks != PAD, k, "teacher", horizon,
-                        train._cat([sc_] * nt))
-    return losses.il_loss(ro)
-  add(f"[E] follower teacher-forced rollout (B={nt * B}, {horizon} steps, L={toks.shape[1]})",
-      lambda p, sc_: per_env(teacher)(p, sc_, keys).sum(), (params["follower"], scenes))
-  if method.cycle_u:  # alone here; make_loss runs these rows inside the [E] passes above
-    Bu = unl["tokens"].shape[0]
-    add(f"unlabeled route (B={Bu})", lambda w: _scalar(rollout.route_of_batch(w, unl)), (world,),
-        ())
-    ur = jax.jit(rollout.route_of_batch)(world, unl)
-    lu = train.decode_limit(unl["tokens"])
-
-    def u_speaker(p):
-      mu, mmu = spk.encode(p, ur.pano, ur.act, ur.mask, key, True)
-      return jnp.sum(spk.score(p, mu, mmu, train._sample(spk, p, mu, mmu, key, lu), key, True))
-    add(f"unlabeled speaker encode + sampled decoding + scoring (B={Bu}, {lu - 1} steps)",
-        u_speaker, (params["speaker"],))
-    dec = jax.jit(lambda p: spk.sample(p, *spk.encode(p, ur.pano, ur.act, ur.mask, key, True),
-                                       key, lu, train=True))(params["speaker"])
-    add(f"unlabeled follower teacher-forced rollout (B={Bu}, {th or P} steps, "
-        f"L={dec.tokens.shape[1]})",
-        lambda p: losses.il_loss(rollout.follow(fol, p, world, unl, dec.tokens, dec.tok_mask, key,
-                                                "teacher", th or P)), (params["follower"],))
+  for i, name in enumerate(names):
+    loss = terms.make_loss(cfg, agents, cfg.method, names[:i + 1])
+    fn = lambda p, w, b, lb, ub, loss=loss: loss(p, w, b, lb, ub, key)[0]
+    row = _timed_piece(f"+ {name}", fn, (state.params, world, state.baselines, lab, unl), (0,),
+                       repeats)
+    prev = rows[-1] if rows else dict(fwd_ms=0.0, fwdbwd_ms=0.0, gflop_fwdbwd=0.0)
+    row.update(term=name, **{f"{k}_increment": row[k] - prev[k]
+                             for k in ("fwd_ms", "fwdbwd_ms", "gflop_fwdbwd")})
+    rows.append(row)
   opt = train.make_optimizer(cfg)
-  grads = jax.tree.map(jnp.ones_like, params)
+  grads = jax.tree.map(jnp.ones_like, state.params)
 
   def update(p, o):
     u, o = opt.update(grads, o, p)
     return _scalar(optax.apply_updates(p, u)) + _scalar(o)
-  add("optimizer update (every agent)", update, (params, state.opt_state), ())
+  row = _timed_piece("optimizer update (every agent)", update, (state.params, state.opt_state), (),
+                     repeats)
+  row.update(term="optimizer", fwd_ms_increment=row["fwd_ms"], fwdbwd_ms_increment=row["fwdbwd_ms"],
+             gflop_fwdbwd_increment=row["gflop_fwdbwd"])
+  rows.append(row)
   return rows
 
 
@@ -324,12 +250,12 @@ def profile(preset: str, scale: str, batch: int, out: str, repeats: int, parts, 
   import jax
   from cccjax import train
   s = build_setup(preset, scale, batch, cache_dir)
-  result = dict(kind="profile", preset=preset, scale=scale, batch=batch, pieces=[], methods=[])
+  result = dict(kind="profile", preset=preset, scale=scale, batch=batch, terms=[], methods=[])
   if "trace" in parts:
     result.update(_profile_trace(s, out, repeats))
-  if "pieces" in parts:
+  if "terms" in parts:
     s["state"] = jax.block_until_ready(train.init_state(s["cfg"], s["agents"]))
-    result["pieces"] = profile_pieces(s, repeats)
+    result["terms"] = profile_terms(s, repeats)
   if "methods" in parts:
     result["methods"] = profile_methods(s, repeats)
   result["peak_rss_mb"] = peak_rss_mb()
@@ -376,28 +302,32 @@ def profile_text(p: dict, mach: dict) -> str:
   if "step_ms" in p:
     lines.append(f"full train_step: {p['step_ms']:.1f} ms (median), compile {p['compile_s']:.1f} s,"
                  f" XLA temporaries {p.get('temp_mb', 0):.0f} MB; trace in {p['trace_dir']}")
-  lines += ["", "Pieces, each jitted alone at the step's shapes ([E]: vmapped over the environments,",
-           "factual and counterfactual; train.make_loss folds them into one batch). fwd+bwd:",
-           "value_and_grad w.r.t.",
-           "the parameters the piece trains.", "",
-           f"{'piece':<78} {'fwd ms':>8} {'fwd+bwd':>8} {'share':>6} {'GFLOP*':>7} {'GFLOP/s':>8}"
-           f" {'temp MB':>8}"]
-  total = sum(r["fwdbwd_ms"] for r in p["pieces"]) or 1.0
-  for r in p["pieces"]:
-    lines.append(f"{r['piece']:<78} {r['fwd_ms']:>8.1f} {r['fwdbwd_ms']:>8.1f}"
-                 f" {100 * r['fwdbwd_ms'] / total:>5.1f}% {r['gflop_fwdbwd']:>7.2f}"
+  lines += ["", "The loss with its terms added one at a time (terms.make_loss over each prefix of the",
+            "method's terms), each jitted alone at the step's shapes; fwd+bwd: value_and_grad w.r.t.",
+            "every agent's parameters; a term's cost is its increment (a shared pass is billed to",
+            "the first term that needs it).", "",
+            f"{'terms':<40} {'fwd ms':>8} {'fwd+bwd':>8} {'+ms':>8} {'share':>6} {'GFLOP*':>7}"
+            f" {'GFLOP/s':>8} {'temp MB':>8}"]
+  total = sum(r["fwdbwd_ms_increment"] for r in p["terms"]) or 1.0
+  for r in p["terms"]:
+    lines.append(f"{r['piece']:<40} {r['fwd_ms']:>8.1f} {r['fwdbwd_ms']:>8.1f}"
+                 f" {r['fwdbwd_ms_increment']:>8.1f} {100 * r['fwdbwd_ms_increment'] / total:>5.1f}%"
+                 f" {r['gflop_fwdbwd']:>7.2f}"
                  f" {1e3 * r['gflop_fwdbwd'] / max(r['fwdbwd_ms'], 1e-9):>8.1f}"
                  f" {r.get('temp_mb_fwdbwd') or 0:>8.0f}")
-  lines.append(f"{'sum of pieces':<78} {'':>8} {total:>8.1f}")
+  lines.append(f"{'loss + optimizer, jitted apart':<40} {'':>8} {'':>8} {total:>8.1f}")
   lines.append("* executed FLOPs of fwd+bwd, the recomputation of rematerialised loop bodies included")
   if "step_ms" in p:
-    lines.append(f"{'full step (one fused program)':<78} {'':>8} {p['step_ms']:>8.1f}")
+    lines.append(f"{'full step (one fused program)':<40} {'':>8} {'':>8} {p['step_ms']:>8.1f}")
   tr = p.get("trace")
   if tr:
     lines += ["", "The full step in the jax.profiler trace: self time of each XLA op (CPU time over all",
               f"threads, per step; {tr['busy_ms']:.0f} ms busy per {p['step_ms']:.0f} ms step), grouped"
               " by the JAX name stack:", ""]
     for name, ms in tr["categories"].items():
+      lines.append(f"  {name:<40} {ms:>8.1f} ms  {100 * ms / tr['busy_ms']:>5.1f}%")
+    lines += ["", "  by loss term (terms.make_loss's scopes; a shared pass under the first term that needs it):"]
+    for name, ms in tr.get("terms", {}).items():
       lines.append(f"  {name:<40} {ms:>8.1f} ms  {100 * ms / tr['busy_ms']:>5.1f}%")
     lines += ["", "  by kind of work:"]
     for name, ms in tr["kinds"].items():
