@@ -16,10 +16,13 @@ from experiments.bench.train import build_setup
 
 
 def _timed_piece(name: str, fn, args, grad_argnums, repeats: int) -> dict:
-  """fn(*args) -> scalar; forward alone and forward + backward (w.r.t. grad_argnums), each jitted."""
+  """fn(*args) -> scalar; forward alone and forward + backward (w.r.t. grad_argnums), each jitted
+  as the train step is (its compiler options)."""
   import jax
+  from cccjax import xla
+  jit = lambda f: jax.jit(f, compiler_options=xla.compiler_options())
   row = dict(piece=name)
-  fwd = jax.jit(fn)
+  fwd = jit(fn)
   t = time.perf_counter()
   c = fwd.lower(*args).compile()
   row["compile_fwd_s"] = time.perf_counter() - t
@@ -27,7 +30,7 @@ def _timed_piece(name: str, fn, args, grad_argnums, repeats: int) -> dict:
   row["fwd_ms"] = 1e3 * _median_time(c, *args, repeats=repeats)
   row["gflop_fwd"] = jaxpr_flops(traced(fn, *args))["total"] / 1e9
   if grad_argnums:
-    both = jax.jit(jax.value_and_grad(fn, argnums=grad_argnums))
+    both = jit(jax.value_and_grad(fn, argnums=grad_argnums))
     t = time.perf_counter()
     c = both.lower(*args).compile()
     row["compile_fwdbwd_s"] = time.perf_counter() - t
