@@ -4,6 +4,9 @@ experiments.beam_table)."""
 
 from __future__ import annotations
 
+import os
+from typing import Any, NamedTuple
+
 import jax
 import numpy as np
 
@@ -116,3 +119,41 @@ def decode_follower(cfg, ds, agents, state, world, eps, decode: str = "greedy", 
   if srs is not None:
     summary["val_seen_sr_by_alpha"] = {str(a): v for a, v in srs.items()}
   return summary, trajs, walk_trajs
+
+
+class RunEvaluation(NamedTuple):
+  """`evaluate_run`'s result."""
+  cfg: Any  # the run's Config
+  step: int  # the restored checkpoint's step
+  dataset: Any  # the run's data (data.dataset.Dataset)
+  episodes: Episodes  # what was evaluated
+  summary: dict | None  # R2R metrics and the speaker's scores ("speaker"); None without goals
+  trajectories: list  # the chosen routes as R2R trajectories
+  traversals: list  # every viewpoint the decoding visited, in order (beam search's rule)
+  captions: dict | None  # path_id -> the speaker's greedy instruction (None without goals)
+
+
+def evaluate_run(workdir: str, split: str = "val_unseen", checkpoint: str = "best",
+                 decode: str = "greedy", width: int = 1, alpha: float | None = None,
+                 episodes: int | None = None, data_dir: str | None = None,
+                 features: str | None = None, cache_dir: str | None = None) -> RunEvaluation:
+  """The agents of a run directory, rebuilt from it alone, on the first `episodes` of `split`:
+  the follower decoded as `decode_follower` does, and (with goals) the speaker's greedy
+  instructions scored against the split's."""
+  from cccjax import experiment, models, sim
+  splits = [split] + (["val_seen"] if decode == "pragmatic" and alpha is None else [])
+  cfg, ds, agents, state, root = experiment.restore_run(
+      workdir, splits, checkpoint, data_dir, features,
+      experiment.DEFAULT_CACHE if cache_dir is None else cache_dir)
+  world = sim.make_world(ds.graphs(), ds.features)
+  eps = first(ds.splits[split], episodes)
+  summary, trajs, walks = decode_follower(cfg, ds, agents, state, world, eps, decode, width, alpha,
+                                          episodes)
+  captions = None
+  if summary is not None:
+    texts = evaluate.split_texts(os.path.join(root, "annotations", f"R2R_{split}.json"))
+    spk_eval = evaluate.make_speaker_eval(agents.speaker,
+                                          models.decode_limit(ds.splits["train"].tokens))
+    summary["speaker"], captions = evaluate.evaluate_speaker(
+        spk_eval, state.params["speaker"], world, eps, ds.vocab, cfg.s.eval_batch, texts)
+  return RunEvaluation(cfg, int(state.step), ds, eps, summary, trajs, walks, captions)

@@ -133,38 +133,27 @@ def label_paths(args) -> None:
 
 
 def evaluate_run(args) -> dict | None:
-  """Rebuilds the agents of a run directory and evaluates them on one split."""
-  splits = [args.split] + (["val_seen"] if args.decode == "pragmatic" and args.alpha is None
-                           else [])
-  cfg, ds, agents, state, root = experiment.restore_run(args.run, splits, args.checkpoint,
-                                                        args.data_dir, args.features, args.cache_dir)
-  world = sim.make_world(ds.graphs(), ds.features)
-  eps = decoding.first(ds.splits[args.split], args.episodes)
-  summary, trajs, walk_trajs = decoding.decode_follower(cfg, ds, agents, state, world, eps,
-                                                        args.decode, args.beam, args.alpha,
-                                                        args.episodes)
+  """`decoding.evaluate_run` on the command line's run and split, with its files written."""
+  r = decoding.evaluate_run(args.run, args.split, args.checkpoint, args.decode, args.beam,
+                            args.alpha, args.episodes, args.data_dir, args.features,
+                            args.cache_dir)
+  ds, eps = r.dataset, r.episodes
   # The R2R format check (the test server's) before a file takes its name.
   check = lambda path: metrics.check_trajectory_file(path, eps, ds.index, nbr=ds.arrays["nbr"],
                                                      nbr_mask=ds.arrays["nbr_mask"])
-  for path, t in ((args.out, trajs), (args.traversal_out, walk_trajs)):
+  for path, t in ((args.out, r.trajectories), (args.traversal_out, r.traversals)):
     if path:
       metrics.write_trajectories(path, eps.instr_ids, t, check=check)
-  if summary is None:
-    print(f"{cfg.preset} step {int(state.step)} on {args.split} ({len(eps)} episodes, no goals):"
+  if r.summary is None:
+    print(f"{r.cfg.preset} step {r.step} on {args.split} ({len(eps)} episodes, no goals):"
           f" trajectories written; score them on the R2R test server")
     return None
-  texts = evaluate.split_texts(os.path.join(root, "annotations", f"R2R_{args.split}.json"))
-  scores, hyps = evaluate.evaluate_speaker(
-      evaluate.make_speaker_eval(agents.speaker, models.decode_limit(ds.splits["train"].tokens)),
-      state.params["speaker"], world,
-      eps, ds.vocab, cfg.s.eval_batch, texts)
   if args.captions_out:
     with open(args.captions_out, "w") as f:
-      json.dump({p: [{"caption": h}] for p, h in sorted(hyps.items())}, f, indent=1)
-  print(f"{cfg.preset} step {int(state.step)} on {args.split}: speaker " +
-        ", ".join(f"{k} {v:.3f}" for k, v in scores.items() if v is not None))
-  summary["speaker"] = scores
-  return summary
+      json.dump({p: [{"caption": h}] for p, h in sorted(r.captions.items())}, f, indent=1)
+  print(f"{r.cfg.preset} step {r.step} on {args.split}: speaker " +
+        ", ".join(f"{k} {v:.3f}" for k, v in r.summary["speaker"].items() if v is not None))
+  return r.summary
 
 
 def main(argv=None) -> int:
