@@ -82,7 +82,7 @@ class Creation(NamedTuple):
 
 class EnvPass(NamedTuple):
   """The forward passes shared by the task and cycle terms, over E environments folded into
-  the batch (rows e·B .. (e+1)·B - 1 are environment e; N = E·B). Logs-probs come with their
+  the batch (rows e·B .. (e+1)·B - 1 are environment e; N = E·B). Log-probs come with their
   masks; rollouts are time-major (T, N). None where no term asked for it."""
   E: int
   follower_x: rollout.Rollout  # the follower teacher-forced on X along the ground truth
