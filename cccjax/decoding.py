@@ -10,7 +10,7 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
-from cccjax import beam, evaluate, metrics
+from cccjax import beam, evaluate, experiment, metrics, models, sim
 from cccjax.data.r2r import Episodes
 
 
@@ -136,15 +136,14 @@ class RunEvaluation(NamedTuple):
 def evaluate_run(workdir: str, split: str = "val_unseen", checkpoint: str = "best",
                  decode: str = "greedy", width: int = 1, alpha: float | None = None,
                  episodes: int | None = None, data_dir: str | None = None,
-                 features: str | None = None, cache_dir: str | None = None) -> RunEvaluation:
+                 features: str | None = None,
+                 cache_dir: str = experiment.DEFAULT_CACHE) -> RunEvaluation:
   """The agents of a run directory, rebuilt from it alone, on the first `episodes` of `split`:
   the follower decoded as `decode_follower` does, and (with goals) the speaker's greedy
   instructions scored against the split's."""
-  from cccjax import experiment, models, sim
   splits = [split] + (["val_seen"] if decode == "pragmatic" and alpha is None else [])
-  cfg, ds, agents, state, root = experiment.restore_run(
-      workdir, splits, checkpoint, data_dir, features,
-      experiment.DEFAULT_CACHE if cache_dir is None else cache_dir)
+  cfg, ds, agents, state, root = experiment.restore_run(workdir, splits, checkpoint, data_dir,
+                                                        features, cache_dir)
   world = sim.make_world(ds.graphs(), ds.features)
   eps = first(ds.splits[split], episodes)
   summary, trajs, walks = decode_follower(cfg, ds, agents, state, world, eps, decode, width, alpha,

@@ -55,7 +55,7 @@ class EnvKey(enum.IntEnum):
 
 
 class Scores(NamedTuple):
-  """One step's per-episode rewards for the running baselines (`train.update_baselines`); None
+  """One step's per-episode rewards for the running baselines (`train._update_baselines`); None
   where the method has no such term."""
   a: jax.Array | None = None  # (E, B) Δ^A: log P(A | X̂) per step, per environment
   x: jax.Array | None = None  # (E, B) Δ^X: log P(X | Â) per word
@@ -413,8 +413,7 @@ def _cycle_out(ctx: Context, per_env: dict, scores: Scores) -> Out:
   """A cycle term's losses, each summed over the environments (on Ē weighted cfg.w_cf_task
   where the method has cycles there, else 0: computed, not trained) and weighted w_cycle."""
   cfg = ctx.cfg
-  E = next(iter(per_env.values())).shape[0]
-  weight = jnp.array([1.0, cfg.w_cf_task * float(ctx.method.cf_cycle)][:E]) * cfg.w_cycle
+  weight = jnp.array([1.0, cfg.w_cf_task * float(ctx.method.cf_cycle)][:ctx.env.E]) * cfg.w_cycle
   return Out({n: jnp.sum(weight * v) for n, v in per_env.items()}, _env_metrics(per_env), scores)
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import os
 import time
@@ -91,11 +92,16 @@ KINDS = (
 )
 
 
-def _term(op_name: str) -> str:
-  """The loss term whose scope (terms.make_loss) holds an op, or the rest of the step."""
+@functools.cache
+def _term_pattern():
   import re
   from cccjax import terms
-  m = re.search(r"(?:^|[/(])(" + "|".join(terms.TERMS) + r")(?=[/)]|$)", op_name)
+  return re.compile(r"(?:^|[/(])(" + "|".join(terms.TERMS) + r")(?=[/)]|$)")
+
+
+def _term(op_name: str) -> str:
+  """The loss term whose scope (terms.make_loss) holds an op, or the rest of the step."""
+  m = _term_pattern().search(op_name)
   return m.group(1) if m else "outside the terms (optimizer, baselines)"
 
 
@@ -199,24 +205,20 @@ def profile_terms(s: dict, repeats: int) -> list[dict]:
   for i, name in enumerate(names):
     loss = terms.make_loss(cfg, agents, cfg.method, names[:i + 1])
     fn = lambda p, w, b, lb, ub, loss=loss: loss(p, w, b, lb, ub, key)[0]
-    row = _timed_piece(f"+ {name}", fn, (state.params, world, state.baselines, lab, unl), (0,),
-                       repeats)
-    prev = rows[-1] if rows else dict(fwd_ms=0.0, fwdbwd_ms=0.0, gflop_fwdbwd=0.0)
-    row.update(term=name, **{f"{k}_increment": row[k] - prev[k]
-                             for k in ("fwd_ms", "fwdbwd_ms", "gflop_fwdbwd")})
-    rows.append(row)
+    rows.append(dict(term=name, **_timed_piece(
+        f"+ {name}", fn, (state.params, world, state.baselines, lab, unl), (0,), repeats)))
   opt = train.make_optimizer(cfg)
   grads = jax.tree.map(jnp.ones_like, state.params)
 
   def update(p, o):
     u, o = opt.update(grads, o, p)
     return _scalar(optax.apply_updates(p, u)) + _scalar(o)
-  row = _timed_piece("optimizer update (every agent)", update, (state.params, state.opt_state), (),
-                     repeats)
-  row.update(term="optimizer", fwd_ms_increment=row["fwd_ms"], fwdbwd_ms_increment=row["fwdbwd_ms"],
-             gflop_fwdbwd_increment=row["gflop_fwdbwd"])
-  rows.append(row)
-  return rows
+  optimizer = dict(term="optimizer", **_timed_piece(
+      "optimizer update (every agent)", update, (state.params, state.opt_state), (), repeats))
+  zero = dict(fwd_ms=0.0, fwdbwd_ms=0.0, gflop_fwdbwd=0.0)
+  for row, prev in zip(rows + [optimizer], [zero] + rows[:-1] + [zero]):  # the optimizer: alone
+    row.update({f"{k}_increment": row[k] - prev[k] for k in zero})
+  return rows + [optimizer]
 
 
 def profile_methods(s: dict, repeats: int) -> list[dict]:
