@@ -8,41 +8,49 @@ every scale on every dataset.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import types
 import typing
 from typing import Any, Callable, Mapping
 
+from flax.core import FrozenDict
+
 from cccjax.constants import ADV_FORMS, BT_SPEAKERS, CREATOR_MIXES, L2_FORMS, LAMBDA_LOGITS
+from cccjax.data.synthetic.config import SIZES
+from cccjax.models.layers import ModelConfig
 
 FOLLOWERS = ("seq2seq", "sf", "rcm")
+MODEL_FIELDS = tuple(f.name for f in dataclasses.fields(ModelConfig) if f.name != "vocab_size")
 SCALES = ("smoke", "cpu", "lowres", "lowres2", "lowres3", "paper")
 
 
 _CHOICES = dict(disc_loss=("bce", "difference"), creator_logit=LAMBDA_LOGITS, creator_mix=CREATOR_MIXES,
                 bt_speaker=BT_SPEAKERS, adv_form=ADV_FORMS, l2_form=L2_FORMS,
                 prng_impl=("rbg", "threefry2x32", "unsafe_rbg"), instructions=("paired", "unrelated"),
-                follower=FOLLOWERS, scale=SCALES)
-
-# Config fields added after runs were recorded: config.json omits them at their defaults.
-_ADDED_LATER = ("aug_labels", "l2_form", "w_disc_mismatch")
+                follower=FOLLOWERS, scale=SCALES, world=tuple(SIZES))
 
 _Bound = tuple[str, Callable[[Any], bool]]
 _AT_LEAST_1: _Bound = ("an integer >= 1", lambda v: v >= 1)
 _POSITIVE: _Bound = ("a finite number > 0", lambda v: v > 0)
 _NON_NEGATIVE: _Bound = ("a finite number >= 0", lambda v: v >= 0)
 _FRACTION: _Bound = ("a number in [0, 1)", lambda v: 0 <= v < 1)
-# Range of every numeric field; None (where the annotation allows it) means the scale's value.
+# Range of every numeric field (checked once the scale's values are in).
 _BOUNDS: dict[str, _Bound] = dict(
     # numpy's generators take non-negative seeds and jax keys 32-bit ones.
     seed=("an integer in [0, 2**31)", lambda v: 0 <= v < 2**31),
-    steps=_AT_LEAST_1, batch=_AT_LEAST_1, unlabeled_batch=_AT_LEAST_1, path_min_edges=_AT_LEAST_1,
+    steps=_AT_LEAST_1, batch=_AT_LEAST_1, unlabeled_batch=_AT_LEAST_1, horizon=_AT_LEAST_1,
+    low_teacher_horizon=_AT_LEAST_1, route_len=_AT_LEAST_1, eval_every=_AT_LEAST_1,
+    eval_batch=_AT_LEAST_1, pretrain_steps=("an integer >= 0", lambda v: v >= 0),
+    path_min_edges=_AT_LEAST_1,
     path_max_edges=_AT_LEAST_1, lr=_POSITIVE, clip_norm=_POSITIVE,
     il_weight=_NON_NEGATIVE, il_weight_aug=_NON_NEGATIVE, w_cycle=_NON_NEGATIVE,
     w_cf_task=_NON_NEGATIVE, w_l2=_NON_NEGATIVE, w_adv=_NON_NEGATIVE, w_disc=_NON_NEGATIVE,
     w_disc_mismatch=_NON_NEGATIVE,
     w_aps=_NON_NEGATIVE,
     env_dropout=_FRACTION, baseline_momentum=_FRACTION)
+_MODEL_BOUNDS: dict[str, _Bound] = {
+    f: _FRACTION if "dropout" in f else _AT_LEAST_1 for f in MODEL_FIELDS + ("vocab_size",)}
 
 
 class ConfigError(ValueError):
@@ -136,7 +144,7 @@ METHODS: dict[str, Method] = {
 @dataclasses.dataclass(frozen=True)
 class Scale:
   """Everything that changes with the compute budget: the world, the schedule, batches, horizons
-  and the agents' sizes (`model`: models.ModelConfig fields; `models.model_config` reads them)."""
+  and the agents' sizes (`model`: models.ModelConfig fields). A `Config` resolves them."""
   world: str  # synthetic world size used by default at this scale
   batch: int
   unlabeled_batch: int
@@ -185,16 +193,30 @@ SCALE_SETTINGS["lowres3"] = dataclasses.replace(SCALE_SETTINGS["lowres"], world=
 
 @dataclasses.dataclass(frozen=True)
 class Config:
-  """Everything a run needs besides the data; serialised into the run directory."""
+  """Everything a run needs besides the data, resolved: each field of the scale table (`Scale`)
+  left None takes the scale's value in `__post_init__`, so a constructed Config holds every
+  number the run uses, once, and config.json records them all."""
   preset: str
   follower: str
   method: Method
   scale: str
   seed: int = 0
-  steps: int | None = None  # None: the scale's
+  # The scale's fields (see `Scale`); None: the scale's. Never None once constructed.
+  world: str | None = None
   batch: int | None = None
   unlabeled_batch: int | None = None
+  horizon: int | None = None
+  low_teacher_horizon: int | None = None
+  route_len: int | None = None
+  steps: int | None = None
+  # None: 0 for the base method; the scale's, or at most a third of `steps` where `steps` is
+  # given (a shortened run keeps its method phase).
+  pretrain_steps: int | None = None
+  eval_every: int | None = None
+  eval_batch: int | None = None
   lr: float | None = None
+  # Agent sizes (models.ModelConfig fields but vocab_size): given ones override the scale's.
+  model: FrozenDict | None = None
   # Unlabeled paths (cycle_u, BT, APS): shortest paths of this many edges, R2R's range (B6).
   path_min_edges: int = 4
   path_max_edges: int = 6
@@ -241,68 +263,64 @@ class Config:
   aug_labels: bool = False
 
   def __post_init__(self):
+    if self.scale not in SCALE_SETTINGS:
+      raise ConfigError("config field", "scale", self.scale, f"one of {SCALES}")
+    self._resolve(SCALE_SETTINGS[self.scale])
     _check_fields(self, _BOUNDS, "config field")
     if self.path_min_edges > self.path_max_edges:
       raise ConfigError("config field", "path_min_edges", self.path_min_edges,
                         f"at most path_max_edges ({self.path_max_edges})")
+    if self.pretrain_steps > self.steps:
+      raise ConfigError("config field", "pretrain_steps", self.pretrain_steps,
+                        f"at most steps ({self.steps})")
     m = self.method
     if self.aug_labels and (m.cycle_u or m.bt or m.aps):  # the unlabeled batch is the file's
       raise ConfigError("config field", "aug_labels", self.aug_labels,
                         f"no augmentation file: method {m.name!r} draws its own unlabeled paths"
                         " (a file trains a base preset, e.g. sf_base, on its instructions)")
 
+  def _resolve(self, scale: Scale) -> None:
+    """Every None scale field from `scale` (frozen: set once, here)."""
+    put = functools.partial(object.__setattr__, self)
+    if self.pretrain_steps is None:
+      put("pretrain_steps", 0 if self.method.name == "base" else scale.pretrain_steps
+          if self.steps is None else min(scale.pretrain_steps, self.steps // 3))
+    for f in dataclasses.fields(Scale):
+      if f.name != "model" and getattr(self, f.name) is None:
+        put(f.name, getattr(scale, f.name))
+    if self.model is not None and not isinstance(self.model, Mapping):
+      raise ConfigError("config field", "model", self.model, "a mapping of agent sizes")
+    unknown = sorted(set(self.model or ()) - set(MODEL_FIELDS))
+    if unknown:
+      raise ConfigError("config field", "model", dict(self.model),
+                        f"sizes among {MODEL_FIELDS} (not {', '.join(unknown)})")
+    sizes = ModelConfig(vocab_size=1, **{**scale.model, **(self.model or {})})
+    try:
+      _check_fields(sizes, _MODEL_BOUNDS, "config field")
+    except ConfigError as e:  # named as --set writes it
+      raise ConfigError("config field", f"model.{e.field}", e.value, e.expected) from None
+    put("model", FrozenDict({k: getattr(sizes, k) for k in MODEL_FIELDS}))
+
   @property
   def rl(self) -> bool:
     return self.follower == "rcm"
 
-  @property
-  def s(self) -> Scale:
-    return SCALE_SETTINGS[self.scale]
-
-  @property
-  def num_steps(self) -> int:
-    return self.steps if self.steps is not None else self.s.steps
-
-  @property
-  def batch_size(self) -> int:
-    return self.batch if self.batch is not None else self.s.batch
-
-  @property
-  def unlabeled_batch_size(self) -> int:
-    return self.unlabeled_batch if self.unlabeled_batch is not None else self.s.unlabeled_batch
-
-  @property
-  def learning_rate(self) -> float:
-    return self.lr if self.lr is not None else self.s.lr
-
-  @property
-  def pretrain_steps(self) -> int:
-    """Steps of the base method first (IL-pretrained agents, as the CCC README recommends): the
-    scale's, or at most a third of the steps where `steps` shortens a run."""
-    if self.method.name == "base":
-      return 0
-    if self.steps is None:
-      return self.s.pretrain_steps
-    return min(self.s.pretrain_steps, self.num_steps // 3)
-
-  @property
-  def schedule(self) -> dict[str, int]:
-    """The step counts as resolved from the scale, recorded with a run: a scale's defaults may
-    change between versions while `steps` stays None."""
-    return dict(steps=self.num_steps, pretrain_steps=self.pretrain_steps)
+  def model_config(self, vocab_size: int) -> ModelConfig:
+    """The agents' sizes for a vocabulary of `vocab_size` words (BOS included)."""
+    return ModelConfig(vocab_size=vocab_size, **self.model)
 
   def to_json(self) -> dict[str, Any]:
-    d = dataclasses.asdict(self)
-    # Fields added later are written only when set, so that older runs still resume.
-    for f in dataclasses.fields(self):
-      if f.name in _ADDED_LATER and d[f.name] == f.default:
-        del d[f.name]
-    return d
+    return {**dataclasses.asdict(self), "model": dict(self.model)}
 
   @staticmethod
-  def from_json(d: Mapping[str, Any]) -> "Config":
+  def from_json(d: Mapping[str, Any], schedule: Mapping[str, int] | None = None) -> "Config":
+    """The config a record describes. Records before the config was resolved hold None for
+    the scale's values, their resolved step counts in the run record's `schedule`, and no
+    fields added since (those take their defaults)."""
     d = dict(d)
     d["method"] = Method(**d["method"])
+    if schedule and d.get("steps") is None:
+      d.update(schedule)
     return Config(**d)
 
 

@@ -36,11 +36,11 @@ def timed_chunks(run, args, episodes, batch: int):
 
 
 def search_split(cfg, agents, state, world, eps, width: int, speaker: bool):
-  run = beam.make_beam_eval(agents.follower, agents.speaker, width, cfg.s.horizon)
+  run = beam.make_beam_eval(agents.follower, agents.speaker, width, cfg.horizon)
   sp = state.params["speaker"] if speaker else None
   # Choice: the same number of rows per call at every width (the eval batch), one episode at least.
   return timed_chunks(run, (state.params["follower"], sp, world), eps,
-                      max(1, cfg.s.eval_batch // width))
+                      max(1, cfg.eval_batch // width))
 
 
 def pick_rows(tree, pick):
@@ -77,9 +77,9 @@ def decode_follower(cfg, ds, agents, state, world, eps, decode: str = "greedy", 
   α None, chosen on val_seen's first `alpha_episodes` episodes, which `ds` must hold)."""
   has_goal = eps.has_goal
   if decode == "greedy":
-    run = evaluate.make_follower_eval(agents.follower, cfg.s.horizon)
+    run = evaluate.make_follower_eval(agents.follower, cfg.horizon)
     (per, nodes, views, valid), compile_s, rate = timed_chunks(
-        run, (state.params["follower"], world), eps, cfg.s.eval_batch)
+        run, (state.params["follower"], world), eps, cfg.eval_batch)
     h, e = evaluate.view_angles(views)
     trajs = metrics.trajectories_from_rollout(ds.index, eps.scan, nodes, valid, h, e)
     if not has_goal:
@@ -154,5 +154,5 @@ def evaluate_run(workdir: str, split: str = "val_unseen", checkpoint: str = "bes
     spk_eval = evaluate.make_speaker_eval(agents.speaker,
                                           models.decode_limit(ds.splits["train"].tokens))
     summary["speaker"], captions = evaluate.evaluate_speaker(
-        spk_eval, state.params["speaker"], world, eps, ds.vocab, cfg.s.eval_batch, texts)
+        spk_eval, state.params["speaker"], world, eps, ds.vocab, cfg.eval_batch, texts)
   return RunEvaluation(cfg, int(state.step), ds, eps, summary, trajs, walks, captions)

@@ -2,7 +2,7 @@
 
     from cccjax import config, experiment
     cfg = config.make_config("sf_ccc", "cpu", seed=0)
-    results = experiment.train_and_evaluate(cfg, experiment.resolve_data(world=cfg.s.world),
+    results = experiment.train_and_evaluate(cfg, experiment.resolve_data(world=cfg.world),
                                             "runs/sf_ccc-cpu-seed0")
 
 The run directory (`cccjax.rundir`) holds config.json, metrics.jsonl, checkpoints (latest, best
@@ -109,8 +109,8 @@ def train_and_evaluate(cfg, data: dict, workdir: str | None = None, *,
   t_start = time.time()
   mesh = parallel.make_mesh()
   try:
-    parallel.check_divisible(mesh, cfg.batch_size, "batch size")
-    parallel.check_divisible(mesh, cfg.unlabeled_batch_size, "unlabeled batch size")
+    parallel.check_divisible(mesh, cfg.batch, "batch size")
+    parallel.check_divisible(mesh, cfg.unlabeled_batch, "unlabeled batch size")
   except ValueError as err:
     raise UsageError(str(err)) from None
   workdir = workdir or os.path.join("runs", f"{cfg.preset}-{cfg.scale}-seed{cfg.seed}")
@@ -152,7 +152,7 @@ def _train_holding(cfg, data, mesh, workdir, t_start, *, cache_dir, ckpt_every, 
     r2r.check_path_edges(unlabeled, ds.arrays, data["aug"])
   else:
     unlabeled = unlabeled_paths(cfg, ds)  # before anything is written: its settings may not fit
-  record = dict(config=cfg.to_json(), data=data, feature_dim=ds.feature_dim, schedule=cfg.schedule,
+  record = dict(config=cfg.to_json(), data=data, feature_dim=ds.feature_dim,
                 versions=rundir.versions(), device=rundir.device_info())
   resuming = rundir.check_run_dir(workdir, record)
   parallel.sync("run_dir_checked")  # every process has looked before process 0 writes
@@ -179,30 +179,29 @@ def _train_holding(cfg, data, mesh, workdir, t_start, *, cache_dir, ckpt_every, 
   say = print if primary else (lambda *a, **k: None)
   if start == 0:
     say(f"{cfg.preset} ({cfg.follower} follower, method {cfg.method.name}), scale {cfg.scale},"
-          f" {cfg.num_steps} steps, data {data['root']} (F = {ds.feature_dim}); parameters: " +
+          f" {cfg.steps} steps, data {data['root']} (F = {ds.feature_dim}); parameters: " +
           ", ".join(f"{a} {param_count(p):,}" for a, p in state.params.items()))
   else:
     say(f"resuming {workdir} at step {start}")
 
   train_eps = ds.splits["train"]
   step_fn = train_lib.make_phased_step(cfg, agents, mesh)
-  fol_eval = evaluate.make_follower_eval(agents.follower, cfg.s.horizon)
-  s = cfg.s
-  log_every = max(1, min(50, cfg.num_steps // 20))
-  ckpt_every = ckpt_every or max(log_every, min(s.eval_every, 200))
+  fol_eval = evaluate.make_follower_eval(agents.follower, cfg.horizon)
+  log_every = max(1, min(50, cfg.steps // 20))
+  ckpt_every = ckpt_every or max(log_every, min(cfg.eval_every, 200))
   params_finite = jax.jit(lambda p: jnp.all(jnp.stack(
       [jnp.isfinite(x).all() for x in jax.tree.leaves(p)])))
 
   if cfg.method.aps:  # is the sampler adversarial? (evaluate.make_aps_check)
-    aps_check = evaluate.make_aps_check(agents, s.low_teacher_horizon)
-    aps_batch = unlabeled.take(np.arange(min(len(unlabeled), s.eval_batch)))
+    aps_check = evaluate.make_aps_check(agents, cfg.low_teacher_horizon)
+    aps_batch = unlabeled.take(np.arange(min(len(unlabeled), cfg.eval_batch)))
 
   def run_eval(st, step):
     row = dict(step=step, kind="eval")
     params = parallel.local_copy(st.params["follower"])
     for split in ("val_seen", "val_unseen"):
       summary, _, _ = evaluate.evaluate_follower(fol_eval, params, world, ds.splits[split],
-                                                 s.eval_batch)
+                                                 cfg.eval_batch)
       row[split] = summary
     if cfg.method.aps:  # the same paths and draw at every evaluation
       out = aps_check(parallel.local_copy(st.params), world, aps_batch,
@@ -211,16 +210,16 @@ def _train_holding(cfg, data, mesh, workdir, t_start, *, cache_dir, ckpt_every, 
     return row
 
   from tqdm import tqdm
-  bar = tqdm(total=cfg.num_steps, initial=start, disable=not (progress and primary),
+  bar = tqdm(total=cfg.steps, initial=start, disable=not (progress and primary),
              dynamic_ncols=True,
              desc=cfg.preset, file=sys.stdout)
   compiled_at = None
   last_good = latest.steps()[-1] if latest.steps() else 0
-  for i in range(start, cfg.num_steps):
+  for i in range(start, cfg.steps):
     t0 = time.time()
     # The same global batch in every process; each transfers only its own rows.
-    lab = train_eps.take(batch_indices(cfg.seed, i, len(train_eps), cfg.batch_size, 0))
-    unl = unlabeled.take(batch_indices(cfg.seed, i, len(unlabeled), cfg.unlabeled_batch_size, 1))
+    lab = train_eps.take(batch_indices(cfg.seed, i, len(train_eps), cfg.batch, 0))
+    unl = unlabeled.take(batch_indices(cfg.seed, i, len(unlabeled), cfg.unlabeled_batch, 1))
     state, m = step_fn(world_mesh, state, parallel.shard_batch(mesh, lab),
                        parallel.shard_batch(mesh, unl), i)
     if compiled_at is None:
@@ -228,8 +227,8 @@ def _train_holding(cfg, data, mesh, workdir, t_start, *, cache_dir, ckpt_every, 
       compiled_at = time.time() - t0  # the first step of this process includes the compile
     done = i + 1
     bar.update(1)
-    log_now = done % log_every == 0 or done == cfg.num_steps
-    ckpt_now = done % ckpt_every == 0 or done == cfg.num_steps
+    log_now = done % log_every == 0 or done == cfg.steps
+    ckpt_now = done % ckpt_every == 0 or done == cfg.steps
     if log_now or ckpt_now:
       m = _floats(jax.device_get(m))
       if not math.isfinite(m["loss"]) or (ckpt_now and not bool(params_finite(state.params))):
@@ -242,7 +241,7 @@ def _train_holding(cfg, data, mesh, workdir, t_start, *, cache_dir, ckpt_every, 
         log.write(dict(step=done, kind="train", **m))
         bar.set_postfix(loss=f"{m['loss']:.2f}", il=f"{m['il']:.2f}",
                         nll=f"{m.get('nll', float('nan')):.2f}")
-    if done % s.eval_every == 0 or done == cfg.num_steps:
+    if done % cfg.eval_every == 0 or done == cfg.steps:
       row = run_eval(state, done)
       log.write(row)
       sr = row["val_unseen"]["sr"]
@@ -288,7 +287,6 @@ def final_results(cfg, ds, world, agents, state, data, fol_eval, workdir) -> dic
   """Follower and speaker of the final state beside the random agent / trivial speaker, plus
   the creator's keep-weights against the synthetic world's landmark views, and plots."""
   from cccjax import evaluate, models, plots, text_metrics
-  s = cfg.s
   spk_eval = evaluate.make_speaker_eval(agents.speaker,
                                         models.decode_limit(ds.splits["train"].tokens))
   train_texts = evaluate.split_texts(os.path.join(data["root"], "annotations", "R2R_train.json"))
@@ -299,9 +297,9 @@ def final_results(cfg, ds, world, agents, state, data, fol_eval, workdir) -> dic
   def agents_on(params, split):
     eps = ds.splits[split]
     fol, _, trajs = evaluate.evaluate_follower(fol_eval, params["follower"], world, eps,
-                                               s.eval_batch, ds.index)
+                                               cfg.eval_batch, ds.index)
     spk, hyps = evaluate.evaluate_speaker(spk_eval, params["speaker"], world, eps, ds.vocab,
-                                          s.eval_batch, texts_of(split))
+                                          cfg.eval_batch, texts_of(split))
     return fol, trajs, spk, hyps
 
   scored = [sp for sp in ("val_seen", "val_unseen", "test")
@@ -330,7 +328,7 @@ def final_results(cfg, ds, world, agents, state, data, fol_eval, workdir) -> dic
   creator = None
   if cfg.method.counterfactual and os.path.exists(landmarks):
     creator = creator_report(cfg, ds, world, agents, state, landmarks, workdir)
-  return dict(preset=cfg.preset, scale=cfg.scale, seed=cfg.seed, steps=cfg.num_steps, splits=out,
+  return dict(preset=cfg.preset, scale=cfg.scale, seed=cfg.seed, steps=cfg.steps, splits=out,
               creator=creator, selected=selected_results(state, out, agents_on, workdir))
 
 
@@ -363,7 +361,7 @@ def creator_report(cfg, ds, world, agents, state, landmarks_path, workdir) -> di
     truth = json.load(f)
   eps = ds.splits["val_unseen"]
   groups = evaluate.path_groups(eps)
-  pids = sorted(groups, key=int)[:cfg.s.eval_batch]
+  pids = sorted(groups, key=int)[:cfg.eval_batch]
   idx = np.array([groups[p][0] for p in pids])
   run = evaluate.make_creator_eval(agents.creator, cfg.method.use_reference)
   lam, mask = jax.device_get(run(state.params["creator"], world, eps.take(idx),

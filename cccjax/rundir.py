@@ -1,6 +1,6 @@
 """A run directory: its record (config.json), its lock, its metrics log.
 
-A directory holds one run: config.json (what the run is: config, data, feature size, schedule,
+A directory holds one run: config.json (what the run is: its resolved config, data, feature size,
 versions, device), metrics.jsonl (and TensorBoard scalars), checkpoints, plots, results. Started
 again on the same directory, a run resumes; a directory of another run is refused, never written.
 """
@@ -63,9 +63,11 @@ def check_run_dir(workdir: str, record: dict) -> bool:
     return False
   with open(path) as f:
     old = json.load(f)
-  # Records written before the schedule was recorded have none: not compared.
-  keys = ("config", "data", "feature_dim") + (("schedule",) if "schedule" in old else ())
-  for key in keys:
+  was = recorded_config(old, path)
+  if was != record["config"]:
+    raise UsageError(f"--workdir {workdir}: a run with a different config"
+                     f" ({config_difference(was, record['config'])}); use another --workdir")
+  for key in ("data", "feature_dim"):
     if old.get(key) != record[key]:
       raise UsageError(f"--workdir {workdir}: a run with a different {key} "
                        f"({json.dumps(old.get(key))[:200]} vs {json.dumps(record[key])[:200]});"
@@ -75,6 +77,23 @@ def check_run_dir(workdir: str, record: dict) -> bool:
     raise UsageError(f"--workdir {workdir}: written by cccjax {old['versions']['cccjax']}"
                      f" (format {old['versions']['format']}); this is {record['versions']['cccjax']}")
   return True
+
+
+def recorded_config(record: dict, path: str) -> dict:
+  """A run record's config as this version writes it (`Config.to_json`). Records from before
+  the config was resolved hold None for the scale's values and their step counts in `schedule`
+  (none before that: then the scale's, as those runs read them)."""
+  from cccjax import config
+  try:
+    return config.Config.from_json(record["config"], record.get("schedule")).to_json()
+  except (KeyError, TypeError, ValueError) as e:
+    raise UsageError(f"{path}: field 'config' is not a config of this version ({e})") from None
+
+
+def config_difference(was: dict, now: dict) -> str:
+  """The fields two configs differ in, each as `name recorded (now: value)`."""
+  keys = sorted(k for k in set(was) | set(now) if was.get(k) != now.get(k))
+  return ", ".join(f"{k} {was.get(k)!r} (now: {now.get(k)!r})" for k in keys)
 
 
 class RunLock:

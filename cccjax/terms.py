@@ -122,7 +122,7 @@ class Context:
   @property
   def teacher_horizon(self) -> int | None:
     """The low-level follower's teacher needs turns: the scale's longer limit (None: the path's)."""
-    return self.cfg.s.low_teacher_horizon if self.agents.follower.low_level else None
+    return self.cfg.low_teacher_horizon if self.agents.follower.low_level else None
 
   @functools.cached_property
   def route(self) -> rollout.Route:
@@ -166,7 +166,7 @@ def env_pass(ctx: Context) -> EnvPass:
   cost per-op dispatch whatever its batch).
   """
   cfg, method, terms = ctx.cfg, ctx.method, ctx.terms
-  fol, spk, s = ctx.agents.follower, ctx.agents.speaker, ctx.cfg.s
+  fol, spk = ctx.agents.follower, ctx.agents.speaker
   params, world = ctx.params, ctx.world
   cycle_x, cycle_a, cycle_u = "cycle_x" in terms, "cycle_a" in terms, "cycle_u" in terms
   scene, E = (None, 1) if ctx.creation is None else (ctx.creation.scene, 2)
@@ -180,9 +180,9 @@ def env_pass(ctx: Context) -> EnvPass:
   ro_s = None
   if cfg.rl or cycle_x:
     ro_s = rollout.follow(fol, params["follower"], world, lab, X, Xm, k(EnvKey.SAMPLE), "sample",
-                          s.horizon, scene)
+                          cfg.horizon, scene)
     if cycle_x:
-      routes.append(rollout.rollout_route(world, lab, ro_s, s.route_len, scene))
+      routes.append(rollout.rollout_route(world, lab, ro_s, cfg.route_len, scene))
   frozen = speaker_frozen(cfg, method)
   n = len(routes) if not frozen or cycle_x else 0  # routes the speaker scores X on (frozen: none)
   if Bu:
@@ -447,7 +447,7 @@ def _augmented(ctx: Context, eps: Batch) -> tuple[rollout.Rollout, dict]:
   metrics = dict(il_aug=losses.il_loss(ro))
   if cfg.rl:
     ro_s = rollout.follow(fol, pf, ctx.world, eps, labels, dec.tok_mask, ctx.rng(Key.AUG_SAMPLE),
-                          "sample", cfg.s.horizon, env_mask=emask)
+                          "sample", cfg.horizon, env_mask=emask)
     metrics["rl_aug"], _ = losses.a2c_loss(ro_s)
   return ro, metrics
 

@@ -20,8 +20,7 @@ from cccjax import losses, parallel, sim, terms, xla
 from cccjax.config import BASE, Config, Method
 from cccjax.data.r2r import Batch
 from cccjax.models import (Creator, Discriminator, Follower, PathSampler, Speaker, make_creator,
-                           make_discriminator, make_follower, make_sampler, make_speaker,
-                           model_config)
+                           make_discriminator, make_follower, make_sampler, make_speaker)
 
 # The agents a state can hold, in the order their initial keys are folded in.
 AGENTS = ("follower", "speaker", "creator", "discriminator", "sampler")
@@ -45,7 +44,7 @@ class Agents:
 
 
 def make_agents(cfg: Config, vocab_size: int, feat_dim: int) -> Agents:
-  mc = model_config(cfg.scale, vocab_size)
+  mc = cfg.model_config(vocab_size)
   kind = "envdrop" if cfg.follower == "rcm" else cfg.follower  # RCM: the EnvDrop architecture
   return Agents(follower=make_follower(kind, mc, feat_dim), speaker=make_speaker(mc, feat_dim),
                 creator=make_creator(mc, feat_dim, cfg.method.use_reference, cfg.creator_logit,
@@ -65,7 +64,7 @@ class TrainState:
 def make_optimizer(cfg: Config) -> optax.GradientTransformation:
   """Per-agent optimizers through one transform (REFERENCE B1/B2: RMSprop for the follower, Adam
   for the speaker; gradient norm clip 40). Choice (paper silent): Adam for creator, d and π_APS."""
-  lr = cfg.learning_rate
+  lr = cfg.lr
   clip = lambda t: optax.chain(optax.clip_by_global_norm(cfg.clip_norm), t)
   transforms = dict(
       follower=clip(optax.rmsprop(lr, decay=0.99, eps=1e-8, eps_in_sqrt=False)),

@@ -50,7 +50,9 @@ def list_presets() -> str:
 
 
 def parse_overrides(items) -> dict:
-  from cccjax.config import Config
+  """FIELD=VALUE items (--set) as make_config's keyword arguments; `model.NAME=VALUE` sets one
+  agent size (models.ModelConfig's NAME) over the scale's."""
+  from cccjax.config import MODEL_FIELDS, Config
   # Options of their own (aug_labels: --aug FILE, which also names the file).
   fixed = ("preset", "follower", "method", "scale", "seed", "steps", "aug_labels")
   allowed = sorted(f.name for f in dataclasses.fields(Config) if f.name not in fixed)
@@ -61,12 +63,18 @@ def parse_overrides(items) -> dict:
       how = ("the preset sets it" if name in ("follower", "method") else
              "use --aug FILE" if name == "aug_labels" else f"use --{name}")
       raise UsageError(f"--set {item!r}: not a --set field ({how})")
-    if not sep or name not in allowed:
-      raise UsageError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {allowed}")
+    size = name.removeprefix("model.") if name.startswith("model.") else None
+    if not sep or (name not in allowed and size not in MODEL_FIELDS):
+      raise UsageError(f"--set {item!r}: expected FIELD=VALUE with FIELD one of {allowed}, or"
+                       f" model.NAME with NAME one of {list(MODEL_FIELDS)}")
     try:
-      out[name] = json.loads(value)  # numbers and booleans; anything else stays a string
+      value = json.loads(value)  # numbers and booleans; anything else stays a string
     except json.JSONDecodeError:
+      pass
+    if size is None:
       out[name] = value
+    else:
+      out["model"] = {**out.get("model", {}), size: value}
   return out
 
 

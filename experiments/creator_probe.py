@@ -98,12 +98,12 @@ def probe(run: str, batches: int = 4, which: str = "latest", cache_dir: str = DE
   eps = ds.splits["train"]
   unlabeled = unlabeled_paths(cfg, ds)  # the run's
   draw = lambda n, size, i: batch_indices(cfg.seed, i, n, size, BATCH_STREAM)
-  idx = [draw(len(eps), cfg.batch_size, i) for i in range(batches)]
+  idx = [draw(len(eps), cfg.batch, i) for i in range(batches)]
   labs = [eps.take(ix) for ix in idx]
-  unls = [unlabeled.take(batch_indices(cfg.seed, i, len(unlabeled), cfg.unlabeled_batch_size,
+  unls = [unlabeled.take(batch_indices(cfg.seed, i, len(unlabeled), cfg.unlabeled_batch,
                                        BATCH_STREAM + 1)) for i in range(batches)]
   route_len = rollout.route_of_batch(world, labs[0]).mask.shape[1]
-  names_for, fn = make_pushes(cfg, agents, world, route_len, cfg.batch_size)
+  names_for, fn = make_pushes(cfg, agents, world, route_len, cfg.batch)
   keys = [jax.random.fold_in(jax.random.key(cfg.seed), 10_000 + i) for i in range(batches)]
   names = tuple(names_for(state.params, state.baselines, labs[0], unls[0], keys[0]))
   values, pushes, masks = [], [], []

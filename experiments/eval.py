@@ -116,7 +116,7 @@ def label_paths(args) -> None:
   # Choice: greedy instructions (deterministic; EnvDrop's file came from its speaker's decoding).
   run = evaluate.make_speaker_eval(agents.speaker, models.decode_limit(ds.splits["train"].tokens))
   records = []
-  for idx, real in evaluate.chunks(len(paths), cfg.s.eval_batch):
+  for idx, real in evaluate.chunks(len(paths), cfg.eval_batch):
     toks = jax.device_get(run(state.params["speaker"], world, paths.take(idx)))
     for j in range(real):
       e = int(idx[j])

@@ -44,7 +44,7 @@ def main(argv=None) -> int:
 
       def train():
         cfg = build_config(args.preset, args.scale, args.seed, args.steps or None, sets)
-        data = experiment.resolve_data("synthetic", None, features, 0, cfg.s.world,
+        data = experiment.resolve_data("synthetic", None, features, 0, cfg.world,
                                        args.cache_dir)
         experiment.train_and_evaluate(cfg, data, workdir, cache_dir=args.cache_dir,
                                       progress=False)

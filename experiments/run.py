@@ -73,7 +73,7 @@ def train(args) -> None:
     jax.distributed.initialize(**dist)
   cfg = build_config(args.preset, args.scale, args.seed, args.steps, args.set)
   data = experiment.resolve_data(args.data, args.data_dir, args.features, args.world_seed,
-                                 cfg.s.world, args.cache_dir)
+                                 cfg.world, args.cache_dir)
   if args.aug:
     if not os.path.isfile(args.aug):
       raise UsageError(f"--aug {args.aug}: file not found")

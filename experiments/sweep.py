@@ -102,20 +102,19 @@ def foreign_run(workdir: str, preset: str, seed: int, args) -> str | None:
   if not os.path.exists(os.path.join(workdir, "config.json")):
     return None
   record = _record_of(workdir)
-  cfg, ver = record["config"], record["versions"]
+  ver = record["versions"]
   want = dict(preset=preset, seed=seed, scale=args.scale, steps=args.steps,
               **parse_overrides(sets_of(args.set, preset)))
   from cccjax import config as config_lib
-  # Every setting, defaults included: a run from before a default changed is not this sweep's.
+  # Every setting, defaults and the scale's values included: a run from before a default
+  # changed is not this sweep's.
   ours = config_lib.make_config(**want).to_json()
+  cfg = rundir.recorded_config(record, os.path.join(workdir, "config.json"))
   changed = sorted(k for k in set(cfg) | set(ours) if cfg.get(k) != ours.get(k))
   if changed:
-    return ", ".join(f"{k} {cfg.get(k)!r} (this sweep: {want[k]!r})" if k in want else
+    return ", ".join(f"{k} {cfg.get(k)!r} (this sweep: {want[k]!r})" if want.get(k) is not None
+                     else f"{k} {cfg.get(k)!r} (this sweep: {ours[k]!r})" if k in want else
                      f"{k} {cfg.get(k)!r} (this code: {ours.get(k)!r})" for k in changed)
-  if "schedule" in record:  # older records have none
-    schedule = config_lib.make_config(preset, args.scale, steps=args.steps).schedule
-    if record["schedule"] != schedule:
-      return f"schedule {record['schedule']} (this sweep: {schedule})"
   if (ver.get("cccjax"), ver.get("format")) != (cccjax.__version__, rundir.FORMAT_VERSION):
     return (f"cccjax {ver.get('cccjax')} format {ver.get('format')} (this code:"
             f" {cccjax.__version__} format {rundir.FORMAT_VERSION})")
@@ -134,7 +133,7 @@ def train_one(args, preset: str, seed: int, workdir: str) -> dict:
 
     def train():
       cfg = build_config(preset, args.scale, seed, args.steps, sets_of(args.set, preset))
-      data = experiment.resolve_data(args.data, args.data_dir, args.features, 0, cfg.s.world,
+      data = experiment.resolve_data(args.data, args.data_dir, args.features, 0, cfg.world,
                                      args.cache_dir)
       experiment.train_and_evaluate(cfg, data, workdir, cache_dir=args.cache_dir, progress=False)
 

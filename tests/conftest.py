@@ -161,8 +161,8 @@ def batches(ds, unl, cfg, step):
   import numpy as np
   tr = ds.splits["train"]
   rng = np.random.default_rng(step)
-  return (placed(tr.take(rng.choice(len(tr), cfg.batch_size, replace=False))),
-          placed(unl.take(rng.choice(len(unl), cfg.s.unlabeled_batch, replace=False))))
+  return (placed(tr.take(rng.choice(len(tr), cfg.batch, replace=False))),
+          placed(unl.take(rng.choice(len(unl), cfg.unlabeled_batch, replace=False))))
 
 
 def finite(tree):

@@ -105,8 +105,8 @@ def test_aps_gradient_routing(aps_setup):
   """The sampler learns from L_APS alone, the follower from its IL on the sampled paths and
   not from L_APS, and the frozen speaker from nothing: exactly zero."""
   ds, world, cfg, agents, state, unl = aps_setup
-  lab = ds.splits["train"].take(np.arange(cfg.batch_size))
-  u = unl.take(np.arange(cfg.unlabeled_batch_size))
+  lab = ds.splits["train"].take(np.arange(cfg.batch))
+  u = unl.take(np.arange(cfg.unlabeled_batch))
   loss = terms.make_loss(cfg, agents, cfg.method)
 
   def peaks(name):
@@ -127,7 +127,7 @@ def test_aps_gradient_routing(aps_setup):
 def test_aps_check_scores_sampled_and_shortest_paths(aps_setup):
   _, world, cfg, agents, state, unl = aps_setup
   b = unl.take(np.arange(16))
-  check = evaluate.make_aps_check(agents, cfg.s.low_teacher_horizon)
+  check = evaluate.make_aps_check(agents, cfg.low_teacher_horizon)
   out = jax.device_get(check(state.params, world, b, jax.random.key(0)))
   assert all(np.isfinite(v).all() for v in out.values())
   assert (out["sampled"] > 0).all() and (out["shortest"] > 0).all()

@@ -1,5 +1,6 @@
 """Module-boundary tests for cccjax.models: shapes, masks, padding, dropout, creator/speaker rules."""
 
+import dataclasses
 import functools
 
 import flax.linen as nn
@@ -12,7 +13,7 @@ from conftest import bitwise, users_compile
 from cccjax import config, models, train
 from cccjax.constants import ANGLE_DIM, EOS, NUM_LOW_ACTIONS, NUM_VIEWS, PAD, UNK
 from cccjax.models import (LowInput, PanoInput, make_creator, make_discriminator, make_follower,
-                           make_speaker, mix, model_config, rebuild_action, record_action)
+                           make_speaker, mix, rebuild_action, record_action)
 from cccjax.models.layers import (LSTM, Dense, Dropout, argmax, LSTMState, SeqEncoder, SoftDotAttention,
                                   categorical, keep_mask, masked_max, masked_softmax, open_uniform,
                                   reverse_valid, rngs_for, sequence_keep_mask, tile_angles,
@@ -20,7 +21,7 @@ from cccjax.models.layers import (LSTM, Dense, Dropout, argmax, LSTMState, SeqEn
 
 VOCAB = 12
 BOS = VOCAB - 1
-CFG = model_config("smoke", VOCAB)
+CFG = config.make_config("sf_base", "smoke").model_config(VOCAB)
 B, K1 = 3, 4  # batch, candidate slots (3 neighbours + STOP)
 
 
@@ -412,7 +413,7 @@ def test_env_mask_replaces_feature_dropout(kind):
   st = st._replace(act_feat=rand(5, st.act_feat.shape))
   obs = pano_obs(5)
   # Only feature dropout is on, and it is strong: any leftover would show.
-  f = make_follower(kind, model_config("smoke", VOCAB, dropout=0.0, feat_dropout=0.9), 5)
+  f = make_follower(kind, dataclasses.replace(CFG, dropout=0.0, feat_dropout=0.9), 5)
   k = key(3)
   ref = step(f, params, st, obs, ctx, cm)[1]
   close(step(f, params, st, obs, ctx, cm, k, True, jnp.ones((B, 5)))[1], ref)

@@ -45,8 +45,8 @@ def _setup(ds):  # as test_train's fixtures build them
 def _batches(ds, unl, cfg, step):
   tr = ds.splits["train"]
   rng = np.random.default_rng(step)
-  return (tr.take(rng.choice(len(tr), cfg.batch_size, replace=False)),
-          unl.take(rng.choice(len(unl), cfg.s.unlabeled_batch, replace=False)))
+  return (tr.take(rng.choice(len(tr), cfg.batch, replace=False)),
+          unl.take(rng.choice(len(unl), cfg.unlabeled_batch, replace=False)))
 
 
 def _flat(prefix, tree):

@@ -404,7 +404,10 @@ BAD_VALUES = dict(
     bt_speaker=("0", "thawed"), adv_form=("1", "hinge"), l2_form=("2", "l1"), w_aps=("big", "-1"),
     unlabeled_batch=("4.5", "0"), path_min_edges=("four", "0"), path_max_edges=("[6]", "-6"),
     prng_impl=("0", "philox"),
-    instructions=("true", "shuffled"))
+    instructions=("true", "shuffled"), world=("1", "huge"), horizon=("ten", "0"),
+    low_teacher_horizon=("[]", "0"), route_len=("1.5", "0"), pretrain_steps=("some", "-1"),
+    eval_every=("often", "0"), eval_batch=("all", "0"), model=("3", '{"depth":2}'),
+    **{"model.hidden": ("wide", "0"), "model.dropout": ("1", "1.5")})
 OWN_OPTION = ("seed", "steps")
 BAD_OPTIONS = (["--ckpt_every", "0"], ["--ckpt_every", "often"], ["--world_seed", "-1"],
                ["--num_processes", "0"], ["--process_id", "-1"], ["--scale", "huge"],
@@ -422,7 +425,8 @@ def test_every_bad_value_exits_2_before_anything_is_written(tiny_world_dir, tmp_
   from cccjax.config import Config
   settable = {f.name for f in dataclasses.fields(Config)} - {"preset", "follower", "method",
                                                             "scale", "aug_labels"}
-  assert set(BAD_VALUES) == settable, "a Config field without bad values to try"
+  assert set(BAD_VALUES) - {"model.hidden", "model.dropout"} == settable, \
+      "a Config field without bad values to try"
   cases = []
   for field, values in BAD_VALUES.items():
     for value in values:
@@ -478,29 +482,63 @@ def test_non_finite_loss_stops_with_the_last_checkpoint_intact(tiny_world_dir, t
 
 
 def test_a_run_directory_with_another_schedule_is_refused(tmp_path):
-  """A scale's default step count may change between versions: the schedule a run resolved is
-  recorded, and a directory whose recorded schedule differs is not resumed with another one."""
-  rec = lambda steps: dict(config={"preset": "sf_ccc"}, data={}, feature_dim=64,
-                           schedule=dict(steps=steps, pretrain_steps=steps // 3),
-                           versions=dict(format=rundir.FORMAT_VERSION, cccjax="0.1.0"))
-  (tmp_path / "config.json").write_text(json.dumps(rec(1200)))
-  assert rundir.check_run_dir(str(tmp_path), rec(1200))  # the same schedule: resumed
-  with pytest.raises(UsageError, match="a run with a different schedule"):
-    rundir.check_run_dir(str(tmp_path), rec(540))
-  old = rec(1200)
-  del old["schedule"]  # written before schedules were recorded: compared as before
-  (tmp_path / "config.json").write_text(json.dumps(old))
-  assert rundir.check_run_dir(str(tmp_path), rec(540))
+  """A scale's default step count may change between versions: a run directory holds its config
+  resolved (every step count written), and one whose steps differ is not resumed with others.
+  Records from before the config was resolved are read with the schedule they recorded."""
+  from cccjax import config
+  cfg = lambda steps=None: config.make_config("sf_ccc", "cpu", steps=steps).to_json()
+  rec = lambda c, **more: dict(config=c, data={}, feature_dim=64, **more,
+                               versions=dict(format=rundir.FORMAT_VERSION, cccjax="0.1.0"))
+  write = lambda r: (tmp_path / "config.json").write_text(json.dumps(r))
+  write(rec(cfg(1200)))
+  assert rundir.check_run_dir(str(tmp_path), rec(cfg(1200)))  # the same schedule: resumed
+  with pytest.raises(UsageError, match=r"different config \(steps 1200 \(now: 700\)\)"):
+    rundir.check_run_dir(str(tmp_path), rec(cfg()))
+  unresolved = {k: v for k, v in cfg(1200).items() if k not in (
+      "world", "horizon", "low_teacher_horizon", "route_len", "pretrain_steps", "eval_every",
+      "eval_batch", "model")}
+  unresolved.update(steps=None, batch=None, unlabeled_batch=None, lr=None)
+  write(rec(unresolved, schedule=dict(steps=1200, pretrain_steps=400)))  # an older version's
+  assert rundir.check_run_dir(str(tmp_path), rec(cfg(1200)))
+  with pytest.raises(UsageError, match="steps 1200 .now: 700"):
+    rundir.check_run_dir(str(tmp_path), rec(cfg()))
+  write(rec(unresolved))  # written before schedules were recorded: the scale's, as they read it
+  assert rundir.check_run_dir(str(tmp_path), rec(cfg()))
+  write(rec(dict(unresolved, hidden=64)))  # not a config of this version
+  with pytest.raises(UsageError, match="field 'config' is not a config of this version"):
+    rundir.check_run_dir(str(tmp_path), rec(cfg()))
 
 
 def test_the_pretraining_is_the_scales_or_a_third_of_a_shortened_run():
   from cccjax import config
   cfg = lambda scale, steps=None: config.make_config("sf_ccc", scale, steps=steps)
-  assert (cfg("cpu").num_steps, cfg("cpu").pretrain_steps) == (700, 400)  # the main run
+  assert (cfg("cpu").steps, cfg("cpu").pretrain_steps) == (700, 400)  # the main run
   assert cfg("cpu", 1200).pretrain_steps == 400  # Table 4's budget: 400, then 800 of the method
   assert cfg("cpu", 30).pretrain_steps == 10 and cfg("lowres").pretrain_steps == 400
   wide = cfg("lowres2")  # lowres with a larger selection split: the same schedule
-  assert (wide.s.world, wide.num_steps, wide.pretrain_steps) == ("lowres2", 1200, 400)
+  assert (wide.world, wide.steps, wide.pretrain_steps) == ("lowres2", 1200, 400)
   more = cfg("lowres3")  # lowres2 with unlabeled houses: the same schedule
-  assert (more.s.world, more.num_steps, more.pretrain_steps) == ("lowres3", 1200, 400)
+  assert (more.world, more.steps, more.pretrain_steps) == ("lowres3", 1200, 400)
   assert config.make_config("sf_base", "cpu").pretrain_steps == 0
+
+
+def test_a_config_holds_every_value_of_its_scale_resolved():
+  """make_config resolves the scale's row into the Config: no field is None, a given field wins
+  over the scale's, one agent size can be set over the others, and config.json's form round-trips."""
+  from cccjax import config
+  from experiments.cli import parse_overrides
+  cfg = config.make_config("sf_ccc", "cpu")
+  scale = config.SCALE_SETTINGS["cpu"]
+  assert all(getattr(cfg, f.name) is not None for f in dataclasses.fields(cfg))
+  assert (cfg.world, cfg.batch, cfg.horizon, cfg.eval_every, cfg.lr) == (
+      scale.world, scale.batch, scale.horizon, scale.eval_every, scale.lr)
+  assert dict(cfg.model) == {**{f: getattr(cfg.model_config(1), f) for f in config.MODEL_FIELDS},
+                             **scale.model}
+  sets = parse_overrides(["model.hidden=64", "horizon=12", "model.dropout=0"])
+  assert sets == dict(model=dict(hidden=64, dropout=0), horizon=12)
+  wide = config.make_config("sf_ccc", "cpu", **sets)
+  assert (wide.horizon, wide.model["hidden"], wide.model["dropout"]) == (12, 64, 0.0)
+  assert wide.model["wemb"] == scale.model["wemb"]  # the other sizes stay the scale's
+  assert wide.model_config(10).hidden == 64 and isinstance(wide.model["dropout"], float)
+  assert config.Config.from_json(json.loads(json.dumps(wide.to_json()))) == wide
+  assert hash(wide) == hash(config.Config.from_json(wide.to_json()))  # a static jit argument

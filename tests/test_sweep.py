@@ -105,15 +105,13 @@ def test_a_sweep_that_cannot_run_exits_2_before_writing(tmp_path, capsys, argv, 
   assert named in capsys.readouterr().err and not out.exists()
 
 
-def _record(preset, scale, schedule=None, **settings):
+def _record(preset, scale, **settings):
   """A config.json of this code's run of `preset` at `scale` with `settings` (every field)."""
   import cccjax
   from cccjax import config as config_lib
   from cccjax import rundir
   record = dict(config=config_lib.make_config(preset, scale, seed=0, **settings).to_json(),
                 versions=dict(cccjax=cccjax.__version__, format=rundir.FORMAT_VERSION))
-  if schedule:
-    record["schedule"] = schedule
   return json.dumps(record)
 
 
@@ -138,7 +136,7 @@ def test_a_run_from_before_a_default_changed_is_refused(tmp_path):
   (run_dir / "config.json").write_text(_record("sf_ccc", "lowres3", w_l2=1.0))
   assert "w_l2 1.0 (this code: 2.5)" in sweep.foreign_run(str(run_dir), "sf_ccc", 0, args)
   (run_dir / "config.json").write_text(_record("sf_ccc", "lowres3", l2_form="mean"))
-  assert "l2_form 'mean' (this code: None)" in sweep.foreign_run(str(run_dir), "sf_ccc", 0, args)
+  assert "l2_form 'mean' (this code: 'rms')" in sweep.foreign_run(str(run_dir), "sf_ccc", 0, args)
 
 
 def test_a_preset_prefixed_set_value_applies_to_that_preset_only(tmp_path):
@@ -155,18 +153,37 @@ def test_a_preset_prefixed_set_value_applies_to_that_preset_only(tmp_path):
       str(tmp_path / "sf_base-seed0"), "sf_bt", 0, args)
 
 
+def _unresolved_record(preset, scale, schedule=None, **settings):
+  """A config.json as versions before the resolved config wrote it: None for the scale's values,
+  none of the fields added since, the step counts (if any) in `schedule`."""
+  record = json.loads(_record(preset, scale, **settings))
+  cfg = record["config"]
+  for name in ("steps", "batch", "unlabeled_batch", "lr"):
+    cfg[name] = settings.get(name)
+  for name in ("world", "horizon", "low_teacher_horizon", "route_len", "pretrain_steps",
+               "eval_every", "eval_batch", "model"):
+    del cfg[name]
+  if schedule:
+    record["schedule"] = schedule
+  return json.dumps(record)
+
+
 def test_a_run_of_another_schedule_is_refused(tmp_path):
-  """The cpu scale's default budget changed (1,200 to 700 steps): a run recorded with the former
-  schedule is not collected as this sweep's, though both have steps=None in their config."""
+  """The cpu scale's default budget changed (1,200 to 700 steps): a run recorded, before the
+  config was resolved, with the former schedule is not collected as this sweep's, though both
+  have steps=None in their config."""
   run_dir = tmp_path / "sweep" / "sf_ccc-seed0"
   run_dir.mkdir(parents=True)
-  (run_dir / "config.json").write_text(
-      _record("sf_ccc", "cpu", schedule=dict(steps=1200, pretrain_steps=400)))
+  write = lambda record: (run_dir / "config.json").write_text(record)
   args = sweep.parse_args(["--scale", "cpu"])
-  assert "schedule {'steps': 1200" in sweep.foreign_run(str(run_dir), "sf_ccc", 0, args)
-  (run_dir / "config.json").write_text(
-      _record("sf_ccc", "cpu", schedule=dict(steps=700, pretrain_steps=400)))
+  write(_unresolved_record("sf_ccc", "cpu", schedule=dict(steps=1200, pretrain_steps=400)))
+  assert sweep.foreign_run(str(run_dir), "sf_ccc", 0, args) == "steps 1200 (this sweep: 700)"
+  write(_unresolved_record("sf_ccc", "cpu", schedule=dict(steps=700, pretrain_steps=400)))
   assert sweep.foreign_run(str(run_dir), "sf_ccc", 0, args) is None
+  write(_unresolved_record("sf_ccc", "cpu"))  # no schedule: the scale's, as those runs read it
+  assert sweep.foreign_run(str(run_dir), "sf_ccc", 0, args) is None
+  write(_record("sf_ccc", "cpu", steps=1200))  # this version's record: every value in the config
+  assert sweep.foreign_run(str(run_dir), "sf_ccc", 0, args) == "steps 1200 (this sweep: 700)"
 
 
 def _finished(run_dir, preset, scale, sr, **settings):

@@ -46,7 +46,7 @@ def test_follower_and_speaker_learn_a_handful_of_episodes(placed_world, smoke_st
   state = train.init_state(cfg, agents)
   tr = ds.splits["train"]
   lab = placed(tr.take(np.arange(8)))
-  u = placed(unl.take(np.arange(cfg.s.unlabeled_batch)))
+  u = placed(unl.take(np.arange(cfg.unlabeled_batch)))
   # Up to 600 steps: compiled as users' programs are, which run them ~4x faster than -O0.
   step = step.lower(world, state, lab, u).compile(users_compile())
   from cccjax import evaluate

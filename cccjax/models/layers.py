@@ -40,14 +40,6 @@ class ModelConfig:
     return self.vocab_size - 1
 
 
-def model_config(scale: str, vocab_size: int, **overrides) -> ModelConfig:
-  """The sizes of one named scale (config.SCALE_SETTINGS[scale].model), with optional overrides."""
-  from cccjax.config import SCALE_SETTINGS
-  if scale not in SCALE_SETTINGS:
-    raise ValueError(f"unknown model scale {scale!r}; expected one of {sorted(SCALE_SETTINGS)}")
-  return ModelConfig(vocab_size=vocab_size, **{**SCALE_SETTINGS[scale].model, **overrides})
-
-
 def rngs_for(rng: jax.Array | None, train: bool) -> dict[str, jax.Array]:
   """The `rngs` argument of `apply`: dropout only draws in training."""
   if not train:

@@ -35,11 +35,11 @@ def bench_eval(follower: str, scale: str, data_dir: str, feature_dim: int, repea
                cache_dir: str) -> dict:
   import jax
   from cccjax import config, evaluate, sim
-  from cccjax.models import make_follower, model_config
+  from cccjax.models import ModelConfig, make_follower
   ds, feats, load_s = _eval_dataset(data_dir, feature_dim, cache_dir)
   world = sim.make_world(ds.graphs(), feats)
   s = config.SCALE_SETTINGS[scale]
-  fol = make_follower(follower, model_config(scale, len(ds.vocab)), feature_dim)
+  fol = make_follower(follower, ModelConfig(vocab_size=len(ds.vocab), **s.model), feature_dim)
   params = jax.jit(fol.init)(jax.random.key(0))
   run = evaluate.make_follower_eval(fol, s.horizon)
   e = ds.splits["val_unseen"]

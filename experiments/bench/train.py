@@ -49,6 +49,9 @@ def build_setup(preset: str, scale: str, batch: int, cache_dir: str, data_dir: s
   from cccjax import config, sim, train
   from cccjax.data import dataset, r2r
   cfg = config.make_config(preset, scale, batch=batch)
+  # Read from the scale table, not the Config: `--compare REV` runs this code over older
+  # revisions' package, whose Config left the scale's values unresolved.
+  sizes = config.SCALE_SETTINGS[scale]
   t = time.perf_counter()
   if data_dir is None:
     root, world_s, cached = _world_root(scale, cache_dir)
@@ -69,10 +72,10 @@ def build_setup(preset: str, scale: str, batch: int, cache_dir: str, data_dir: s
   tr = ds.splits["train"]
   unl = r2r.sample_paths(ds.arrays, ds.index, ds.augmentation_scans(), 1000, seed=0)
   rng = np.random.default_rng(0)
-  lab = tr.take(rng.choice(len(tr), cfg.batch_size, replace=False))
-  u = unl.take(rng.choice(len(unl), cfg.s.unlabeled_batch, replace=False))
-  return dict(cfg=cfg, ds=ds, world=world, agents=agents, state=state, lab=lab, unl=u, tr=tr,
-              unl_all=unl,
+  lab = tr.take(rng.choice(len(tr), cfg.batch, replace=False))
+  u = unl.take(rng.choice(len(unl), sizes.unlabeled_batch, replace=False))
+  return dict(cfg=cfg, sizes=sizes, ds=ds, world=world, agents=agents, state=state, lab=lab,
+              unl=u, tr=tr, unl_all=unl,
               world_s=world_s, world_cached=cached, load_s=load_s, init_s=init_s)
 
 
@@ -129,16 +132,16 @@ def bench_train(preset: str, scale: str, batch: int, steps: int, warmup: int,
   step_s = float(np.median(times))
   loss = float(m["loss"])
   import cccjax
-  return dict(kind="train", preset=preset, scale=scale, batch=cfg.batch_size,
-              unlabeled_batch=cfg.s.unlabeled_batch,
-              world="r2r" if data_dir else cfg.s.world, feature_dim=s["world"].feature_dim,
+  return dict(kind="train", preset=preset, scale=scale, batch=cfg.batch,
+              unlabeled_batch=s["sizes"].unlabeled_batch,
+              world="r2r" if data_dir else s["sizes"].world, feature_dim=s["world"].feature_dim,
               fresh_batches=fresh_batches, source=os.path.dirname(os.path.dirname(cccjax.__file__)),
               world_build_s=s["world_s"], world_cached=s["world_cached"], load_s=s["load_s"],
               init_s=s["init_s"], lower_s=lower_s, compile_s=compile_s,
               lower_compile_s=lower_s + compile_s, first_step_s=first_s, timed_steps=timed,
               warmup_steps=warmup, step_s=step_s, step_min_s=float(np.min(times)),
               step_times_s=times, step_cpu_s=float(np.median(cpu)),
-              episodes_per_s=cfg.batch_size / step_s,
+              episodes_per_s=cfg.batch / step_s,
               gflop_xla=None if flops_xla is None else flops_xla / 1e9,
               gflop=counts["total"] / 1e9, gflop_matmul=counts["matmul"] / 1e9,
               gflop_executed=executed["total"] / 1e9,
@@ -160,8 +163,8 @@ def _batches(s: dict, fresh: bool):
   tr, unl, cfg = s["tr"], s["unl_all"], s["cfg"]
   rng = np.random.default_rng(1)
   while True:
-    yield (tr.take(rng.choice(len(tr), cfg.batch_size, replace=False)),
-           unl.take(rng.choice(len(unl), cfg.s.unlabeled_batch, replace=False)))
+    yield (tr.take(rng.choice(len(tr), cfg.batch, replace=False)),
+           unl.take(rng.choice(len(unl), s["sizes"].unlabeled_batch, replace=False)))
 
 
 def bench_seeds(preset: str, scale: str, batch: int, seeds: int, steps: int,
@@ -181,7 +184,7 @@ def bench_seeds(preset: str, scale: str, batch: int, seeds: int, steps: int,
   # with the same options.
   many = jax.jit(jax.vmap(step.__wrapped__, in_axes=(None, 0, 0, 0)), donate_argnums=(1,),
                  compiler_options=xla.compiler_options())
-  out = dict(kind="seeds", preset=preset, scale=scale, batch=cfg.batch_size, seeds=seeds)
+  out = dict(kind="seeds", preset=preset, scale=scale, batch=cfg.batch, seeds=seeds)
   for name, fn, state, lab, unl in (("one", step, s["state"], s["lab"], s["unl"]),
                                     ("vmapped", many, stacked, rows(s["lab"]), rows(s["unl"]))):
     t = time.perf_counter()
