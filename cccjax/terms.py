@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+from flax import struct
 
 from cccjax import losses, rollout, sim
 from cccjax.config import Config, Method
@@ -55,15 +56,53 @@ class EnvKey(enum.IntEnum):
 
 
 class Scores(NamedTuple):
-  """One step's per-episode rewards for the running baselines (`train._update_baselines`); None
-  where the method has no such term."""
-  a: jax.Array | None = None  # (E, B) Δ^A: log P(A | X̂) per step, per environment
-  x: jax.Array | None = None  # (E, B) Δ^X: log P(X | Â) per word
-  u: jax.Array | None = None  # (Bu,) Δ^{A'} on the unlabeled paths
-  p: jax.Array | None = None  # (Bu,) APS: the follower's loss on π_APS's paths
+  """One step's per-episode rewards for the running baselines (`Baselines.update`), one field
+  per score-function term; None where the method has no such term."""
+  cycle_a: jax.Array | None = None  # (E, B) Δ^A: log P(A | X̂) per step, per environment
+  cycle_x: jax.Array | None = None  # (E, B) Δ^X: log P(X | Â) per word
+  cycle_u: jax.Array | None = None  # (Bu,) Δ^{A'} on the unlabeled paths
+  aps: jax.Array | None = None  # (Bu,) APS: the follower's loss on π_APS's paths
 
   def merge(self, other: "Scores") -> "Scores":
     return self._replace(**{k: v for k, v in other._asdict().items() if v is not None})
+
+
+@struct.dataclass
+class Baseline:
+  """The running mean b of a term's rewards (losses.update_baseline) and the batches it has seen."""
+  mean: jax.Array  # () or (E,): one per environment
+  count: jax.Array  # like mean
+
+
+@struct.dataclass
+class Baselines:
+  """The train state's reward baselines, one per score-function term (the fields of `Scores`)."""
+  cycle_a: Baseline  # (2,) Δ^A's b_f: the factual, then the counterfactual environment
+  cycle_x: Baseline  # (2,) Δ^X's b_s
+  cycle_u: Baseline  # () Δ^{A'}'s b_u
+  aps: Baseline | None = None  # () π_APS's (method aps only)
+
+  @staticmethod
+  def zeros(aps: bool) -> "Baselines":
+    zero = lambda *shape: Baseline(jnp.zeros(shape, jnp.float32), jnp.zeros(shape, jnp.float32))
+    return Baselines(zero(2), zero(2), zero(), zero() if aps else None)
+
+  def update(self, scores: Scores, momentum: float) -> "Baselines":
+    """Each baseline moved towards its term's scores of this step (those not None)."""
+    new = {}
+    for name, got in scores._asdict().items():
+      if got is None:
+        continue
+      b = getattr(self, name)
+      if b.mean.ndim:  # one per environment: got is (E, B), E at most the baseline's
+        mean, count = b.mean, b.count
+        for e in range(got.shape[0]):
+          m, n = losses.update_baseline(mean[e], count[e], got[e], momentum)
+          mean, count = mean.at[e].set(m), count.at[e].set(n)
+        new[name] = Baseline(mean, count)
+      else:
+        new[name] = Baseline(*losses.update_baseline(b.mean, b.count, got, momentum))
+    return self.replace(**new)
 
 
 class Out(NamedTuple):
@@ -106,7 +145,7 @@ class Context:
   terms: tuple[str, ...]  # the terms being computed: the shared pass computes what they need
   params: dict
   world: sim.World
-  baselines: dict
+  baselines: Baselines
   lab: Batch  # the labelled batch
   unl: Batch  # the unlabeled paths (cycle_u, BT, APS) or the augmentation file's (--aug)
   key: jax.Array
@@ -300,9 +339,9 @@ def cycle_x(ctx: Context) -> Out:
   lp, lm = env.speaker_x_sampled
   t = jax.vmap(functools.partial(losses.batched_cycle_term, follower_scores=False))(
       _by_env(lp, E), _by_env(lm, E), _by_env(env.sampled.logp.T, E),
-      _by_env(env.sampled.mask.T, E), ctx.baselines["s"][:E])
+      _by_env(env.sampled.mask.T, E), ctx.baselines.cycle_x.mean[:E])
   per_env = dict(cyc_x_speaker=t.scorer.mean(-1), cyc_x_follower=t.sampler.mean(-1))
-  return _cycle_out(ctx, per_env, Scores(x=t.score))
+  return _cycle_out(ctx, per_env, Scores(cycle_x=t.score))
 
 
 def cycle_a(ctx: Context) -> Out:
@@ -313,18 +352,19 @@ def cycle_a(ctx: Context) -> Out:
   ro, (logp, mask) = env.follower_xhat, env.xhat
   t = jax.vmap(functools.partial(losses.batched_cycle_term, follower_scores=True))(
       _by_env(ro.logp.T, E), _by_env(ro.mask.T, E), _by_env(logp, E), _by_env(mask, E),
-      ctx.baselines["f"][:E])
+      ctx.baselines.cycle_a.mean[:E])
   per_env = dict(cyc_a_follower=t.scorer.mean(-1), cyc_a_speaker=t.sampler.mean(-1))
-  return _cycle_out(ctx, per_env, Scores(a=t.score))
+  return _cycle_out(ctx, per_env, Scores(cycle_a=t.score))
 
 
 def cycle_u(ctx: Context) -> Out:
   """Δ^{A'}_E: Δ^A on the unlabeled paths A' (factual environment, baseline b_u)."""
   ro, (logp, mask) = ctx.env.follower_u, ctx.env.xhat_u
-  t = losses.batched_cycle_term(ro.logp.T, ro.mask.T, logp, mask, ctx.baselines["u"], True)
+  t = losses.batched_cycle_term(ro.logp.T, ro.mask.T, logp, mask, ctx.baselines.cycle_u.mean,
+                                 True)
   metrics = dict(cyc_u_follower=t.scorer.mean(), cyc_u_speaker=t.sampler.mean())
   loss = ctx.cfg.w_cycle * (metrics["cyc_u_follower"] + metrics["cyc_u_speaker"])
-  return Out(dict(cyc_u=loss), metrics, Scores(u=t.score))
+  return Out(dict(cyc_u=loss), metrics, Scores(cycle_u=t.score))
 
 
 def bt(ctx: Context) -> Out:
@@ -344,11 +384,12 @@ def aps(ctx: Context) -> Out:
   ro, metrics = _augmented(ctx, rollout.path_episodes(unl, paths))
   reward = jax.lax.stop_gradient(losses.il_per_episode(ro))
   # Choice: before any history the batch mean is the baseline (the cycle terms start at 0).
-  base = jnp.where(ctx.baselines["np"] == 0, reward.mean(), ctx.baselines["p"])
+  b = ctx.baselines.aps
+  base = jnp.where(b.count == 0, reward.mean(), b.mean)
   metrics["aps"] = losses.aps_loss(paths.logp, paths.mask, reward, base)
   metrics.update(aps_reward=reward.mean(), aps_moves=paths.mask.sum(0).mean())
   parts = dict(aps=cfg.w_aps * metrics["aps"], **_augmentation_losses(cfg, metrics))
-  return Out(parts, metrics, Scores(p=reward))
+  return Out(parts, metrics, Scores(aps=reward))
 
 
 def aug_file(ctx: Context) -> Out:

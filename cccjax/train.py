@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from cccjax import losses, parallel, sim, terms, xla
+from cccjax import parallel, sim, terms, xla
 from cccjax.config import BASE, Config, Method
 from cccjax.data.r2r import Batch
 from cccjax.models import (Creator, Discriminator, Follower, PathSampler, Speaker, make_creator,
@@ -57,7 +57,7 @@ class TrainState:
   step: jax.Array  # () int32 updates done
   params: dict  # {follower, speaker, creator, discriminator}, + sampler for APS (agents_of)
   opt_state: Any
-  baselines: dict  # running means of the rewards: cycles f (2,), s (2,), u (), APS p (); counts n*
+  baselines: terms.Baselines  # running means of the score-function terms' rewards
   key: jax.Array  # typed base key; step keys are fold_in(key, step)
 
 
@@ -113,29 +113,9 @@ def _agent_init(agent, key: jax.Array) -> Any:
 
 
 def _init_rest(cfg: Config, params: dict, key: jax.Array) -> TrainState:
-  zeros = lambda *s: jnp.zeros(s, jnp.float32)
-  baselines = dict(f=zeros(2), s=zeros(2), u=zeros(), nf=zeros(2), ns=zeros(2), nu=zeros())
-  if cfg.method.aps:  # π_APS's reward baseline
-    baselines.update(p=zeros(), np=zeros())
   return TrainState(step=jnp.zeros((), jnp.int32), params=params,
-                    opt_state=make_optimizer(cfg).init(params), baselines=baselines, key=key)
-
-
-def _update_baselines(cfg: Config, bl: dict, scores: terms.Scores) -> dict:
-  """The running means b (and counts n) of each term's rewards: Δ^A's f and Δ^X's s one per
-  environment, Δ^{A'}'s u and APS's p."""
-  bl = dict(bl)
-  m = cfg.baseline_momentum
-  for per_env, key in ((scores.a, "f"), (scores.x, "s")):
-    if per_env is not None:  # (E, B)
-      for e in range(per_env.shape[0]):
-        b, n = losses.update_baseline(bl[key][e], bl["n" + key][e], per_env[e], m)
-        bl[key] = bl[key].at[e].set(b)
-        bl["n" + key] = bl["n" + key].at[e].set(n)
-  for reward, key in ((scores.u, "u"), (scores.p, "p")):
-    if reward is not None:
-      bl[key], bl["n" + key] = losses.update_baseline(bl[key], bl["n" + key], reward, m)
-  return bl
+                    opt_state=make_optimizer(cfg).init(params),
+                    baselines=terms.Baselines.zeros(cfg.method.aps), key=key)
 
 
 def make_train_step(cfg: Config, agents: Agents, method: Method | None = None,
@@ -161,7 +141,7 @@ def make_train_step(cfg: Config, agents: Agents, method: Method | None = None,
     for a in frozen:  # a frozen agent keeps its parameters exactly (no optimizer momentum)
       updates[a] = jax.tree.map(jnp.zeros_like, updates[a])
     params = optax.apply_updates(state.params, updates)
-    baselines = _update_baselines(cfg, state.baselines, scores)
+    baselines = state.baselines.update(scores, cfg.baseline_momentum)
     aux.update({f"gnorm_{a}": optax.tree.norm(g) for a, g in grads.items()})
     new = state.replace(step=state.step + 1, params=params, opt_state=opt_state,
                         baselines=baselines)

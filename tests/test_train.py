@@ -37,7 +37,8 @@ def test_train_step_traces_once_and_updates_everything(placed_world, smoke_step)
     moved = jax.tree.leaves(jax.tree.map(lambda x, y: np.abs(x - np.asarray(y)).max(), before[a],
                                          state.params[a]))
     assert max(moved) > 0, a
-  assert float(state.baselines["nf"][0]) == 3 and float(state.baselines["ns"][1]) == 3
+  bl = state.baselines
+  assert float(bl.cycle_a.count[0]) == 3 and float(bl.cycle_x.count[1]) == 3 and bl.aps is None
 
 
 def test_follower_and_speaker_learn_a_handful_of_episodes(placed_world, smoke_step):
