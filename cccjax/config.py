@@ -282,7 +282,7 @@ class Config:
   def _resolve(self, scale: Scale) -> None:
     """Every None scale field from `scale` (frozen: set once, here)."""
     put = functools.partial(object.__setattr__, self)
-    if self.pretrain_steps is None:
+    if self.pretrain_steps is None and (self.steps is None or _type_ok(self.steps, int)):
       put("pretrain_steps", 0 if self.method.name == "base" else scale.pretrain_steps
           if self.steps is None else min(scale.pretrain_steps, self.steps // 3))
     for f in dataclasses.fields(Scale):

@@ -542,3 +542,7 @@ def test_a_config_holds_every_value_of_its_scale_resolved():
   assert wide.model_config(10).hidden == 64 and isinstance(wide.model["dropout"], float)
   assert config.Config.from_json(json.loads(json.dumps(wide.to_json()))) == wide
   assert hash(wide) == hash(config.Config.from_json(wide.to_json()))  # a static jit argument
+  for bad, named in ((dict(steps="two"), "steps='two'"), (dict(model=dict(hidden=0)), "model.hidden=0"),
+                     (dict(model=dict(depth=2)), "not depth"), (dict(world="huge"), "world='huge'")):
+    with pytest.raises(config.ConfigError, match=named):  # from Python too: named, not a TypeError
+      config.make_config("sf_ccc", "cpu", **bad)
