@@ -70,7 +70,9 @@ def build_setup(preset: str, scale: str, batch: int, cache_dir: str, data_dir: s
   state = jax.block_until_ready(train.init_state(cfg, agents))
   init_s = time.perf_counter() - t
   tr = ds.splits["train"]
-  unl = r2r.sample_paths(ds.arrays, ds.index, ds.augmentation_scans(), 1000, seed=0)
+  # Revisions before unlabeled houses sample from the train scans (the same where a world has none).
+  scans = ds.augmentation_scans() if hasattr(ds, "augmentation_scans") else ds.split_scans("train")
+  unl = r2r.sample_paths(ds.arrays, ds.index, scans, 1000, seed=0)
   rng = np.random.default_rng(0)
   lab = tr.take(rng.choice(len(tr), cfg.batch, replace=False))
   u = unl.take(rng.choice(len(unl), sizes.unlabeled_batch, replace=False))
