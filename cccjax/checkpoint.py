@@ -21,6 +21,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from cccjax.errors import UsageError
 from cccjax.train import TrainState
 
 _MANIFEST = "manifest"  # present in packed checkpoints; format 1 stored one array per leaf
@@ -178,6 +179,17 @@ class Checkpoints:
         warnings.warn(f"{self.directory}: checkpoint {s} could not be restored ({type(err).__name__}:"
                       f" {err}); falling back to the previous one")
     return None
+
+  def resume(self, like: TrainState) -> TrainState | None:
+    """The newest restorable checkpoint of a run being resumed; None where the run saved none.
+    Where it saved some and none restores (another model, another version's layout), an error:
+    starting again from the initial state would write over that run's checkpoints."""
+    state = self.restore(like)
+    if state is None and self.steps():
+      raise UsageError(f"{self.directory}: none of the checkpoints (steps "
+                       f"{', '.join(map(str, self.steps()))}) restores into this model (the"
+                       " warnings above say why); use another --workdir")
+    return state
 
   def close(self) -> None:
     self.manager.close()

@@ -169,7 +169,7 @@ def _train_holding(cfg, data, mesh, workdir, t_start, *, cache_dir, ckpt_every, 
   best = checkpoint.Checkpoints(os.path.join(workdir, "ckpt_best"), max_to_keep=1)
   # A resume restores into a template: the initialisers are neither compiled nor run (they
   # took 26.5 s of the start against 2.7 s for sf_ccc's smoke agents on the slowest machine).
-  restored = latest.restore(train_lib.state_template(cfg, agents)) if resuming else None
+  restored = latest.resume(train_lib.state_template(cfg, agents)) if resuming else None
   state = train_lib.init_state(cfg, agents, mesh=mesh) if restored is None else restored
   start = int(state.step)
   log = rundir.MetricsLog(os.path.join(workdir, "metrics.jsonl"), keep_until=start, writer=primary,

@@ -9,6 +9,7 @@ import orbax.checkpoint as ocp
 import pytest
 
 from cccjax import checkpoint, parallel
+from cccjax.errors import UsageError
 from cccjax.train import TrainState
 
 
@@ -61,6 +62,11 @@ def test_a_checkpoint_of_another_model_is_refused_by_leaf(tmp_path):
   with pytest.warns(UserWarning, match=r"not of this model \(leaf opt_state/0/mu/follower/w is "
                                        r"float32\[3, 2\], expected float32\[4, 2\]\)"):
     assert checkpoint.Checkpoints(str(tmp_path)).restore(_state(0, width=4)) is None
+  # A resumed run whose checkpoints none restores stops, rather than start over on them.
+  with pytest.warns(UserWarning), pytest.raises(UsageError,
+                                                match=r"none of the checkpoints \(steps 7\)"):
+    checkpoint.Checkpoints(str(tmp_path)).resume(_state(0, width=4))
+  assert checkpoint.Checkpoints(str(tmp_path / "none")).resume(_state(0, width=4)) is None
 
 
 def test_a_format_1_checkpoint_restores(tmp_path):
