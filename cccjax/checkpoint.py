@@ -85,6 +85,24 @@ def unpack(packed: dict) -> tuple[list, list[np.ndarray]]:
   return manifest, leaves
 
 
+# The reward baselines before they were typed (terms.Baselines): a dict of running means and counts.
+_UNTYPED_BASELINES = dict(f=("cycle_a", "mean"), nf=("cycle_a", "count"), s=("cycle_x", "mean"),
+                          ns=("cycle_x", "count"), u=("cycle_u", "mean"), nu=("cycle_u", "count"),
+                          p=("aps", "mean"), np=("aps", "count"))
+
+
+def _upgraded(saved: list, leaves: list, expected: list) -> tuple[list, list]:
+  """An older checkpoint's leaves under this version's names, in this version's order, where
+  only their names changed (the untyped reward baselines); any other manifest as it is."""
+  rename = lambda path: (["baselines", *_UNTYPED_BASELINES[path[1]]] if len(path) == 2 and
+                         path[0] == "baselines" and path[1] in _UNTYPED_BASELINES else path)
+  by_name = {tuple(rename(m[0])): ([rename(m[0]), *m[1:]], x) for m, x in zip(saved, leaves)}
+  if saved == expected or set(by_name) != {tuple(m[0]) for m in expected}:
+    return saved, leaves
+  pairs = [by_name[tuple(m[0])] for m in expected]
+  return [m for m, _ in pairs], [x for _, x in pairs]
+
+
 def _check_manifest(directory: str, step: int, saved: list, expected: list) -> None:
   if saved == expected:
     return
@@ -167,8 +185,9 @@ class Checkpoints:
       try:
         meta = self._metadata(s)
         if _MANIFEST in meta:
-          manifest, leaves = unpack(self._read(s, meta))
-          _check_manifest(self.directory, s, manifest, _manifest(template))
+          expected = _manifest(template)
+          manifest, leaves = _upgraded(*unpack(self._read(s, meta)), expected)
+          _check_manifest(self.directory, s, manifest, expected)
         else:
           leaves = self._read_format1(s, template)
         flat, treedef = jax.tree.flatten(template)

@@ -94,3 +94,25 @@ def test_pack_unpack_keeps_order_across_dtypes():
   assert [m[0] for m in manifest] == [["a"], ["b"], ["c"]]
   for x, y in zip(leaves, jax.tree.leaves(tree), strict=True):
     np.testing.assert_array_equal(x, np.asarray(y))
+
+
+def test_a_checkpoint_with_untyped_reward_baselines_restores_into_the_typed_ones(tmp_path):
+  """Checkpoints from before terms.Baselines held the running means and counts as a dict
+  (f, nf: Δ^A; s, ns: Δ^X; u, nu: Δ^{A'}); a run saved then resumes with the same values."""
+  from cccjax import terms
+  old = _state(1)
+  rng = np.random.default_rng(5)
+  values = {k: rng.normal(size=(2,) if k in ("f", "nf", "s", "ns") else ()).astype(np.float32)
+            for k in ("f", "nf", "s", "ns", "u", "nu")}
+  mesh = parallel.make_mesh()
+  old = old.replace(baselines=parallel.replicate(mesh, values))
+  checkpoint.Checkpoints(str(tmp_path)).save(old)
+  like = old.replace(baselines=parallel.replicate(mesh, terms.Baselines.zeros(aps=False)))
+  back = checkpoint.Checkpoints(str(tmp_path)).restore(like)
+  bl = back.baselines
+  for name, mean, count in (("cycle_a", "f", "nf"), ("cycle_x", "s", "ns"), ("cycle_u", "u", "nu")):
+    np.testing.assert_array_equal(np.asarray(getattr(bl, name).mean), values[mean])
+    np.testing.assert_array_equal(np.asarray(getattr(bl, name).count), values[count])
+  for x, y in zip(_leaves(back.params), _leaves(old.params), strict=True):
+    np.testing.assert_array_equal(x, y)
+
