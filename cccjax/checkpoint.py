@@ -94,10 +94,12 @@ _UNTYPED_BASELINES = dict(f=("cycle_a", "mean"), nf=("cycle_a", "count"), s=("cy
 def _upgraded(saved: list, leaves: list, expected: list) -> tuple[list, list]:
   """An older checkpoint's leaves under this version's names, in this version's order, where
   only their names changed (the untyped reward baselines); any other manifest as it is."""
+  if saved == expected:
+    return saved, leaves
   rename = lambda path: (["baselines", *_UNTYPED_BASELINES[path[1]]] if len(path) == 2 and
                          path[0] == "baselines" and path[1] in _UNTYPED_BASELINES else path)
   by_name = {tuple(rename(m[0])): ([rename(m[0]), *m[1:]], x) for m, x in zip(saved, leaves)}
-  if saved == expected or set(by_name) != {tuple(m[0]) for m in expected}:
+  if set(by_name) != {tuple(m[0]) for m in expected}:
     return saved, leaves
   pairs = [by_name[tuple(m[0])] for m in expected]
   return [m for m, _ in pairs], [x for _, x in pairs]

@@ -90,10 +90,14 @@ def recorded_config(record: dict, path: str) -> dict:
     raise UsageError(f"{path}: field 'config' is not a config of this version ({e})") from None
 
 
+def changed_fields(was: dict, now: dict) -> list[str]:
+  """The fields two configs (`Config.to_json`) differ in, sorted."""
+  return sorted(k for k in set(was) | set(now) if was.get(k) != now.get(k))
+
+
 def config_difference(was: dict, now: dict) -> str:
   """The fields two configs differ in, each as `name recorded (now: value)`."""
-  keys = sorted(k for k in set(was) | set(now) if was.get(k) != now.get(k))
-  return ", ".join(f"{k} {was.get(k)!r} (now: {now.get(k)!r})" for k in keys)
+  return ", ".join(f"{k} {was.get(k)!r} (now: {now.get(k)!r})" for k in changed_fields(was, now))
 
 
 class RunLock:

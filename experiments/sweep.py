@@ -110,11 +110,11 @@ def foreign_run(workdir: str, preset: str, seed: int, args) -> str | None:
   # changed is not this sweep's.
   ours = config_lib.make_config(**want).to_json()
   cfg = rundir.recorded_config(record, os.path.join(workdir, "config.json"))
-  changed = sorted(k for k in set(cfg) | set(ours) if cfg.get(k) != ours.get(k))
-  if changed:
-    return ", ".join(f"{k} {cfg.get(k)!r} (this sweep: {want[k]!r})" if want.get(k) is not None
-                     else f"{k} {cfg.get(k)!r} (this sweep: {ours[k]!r})" if k in want else
-                     f"{k} {cfg.get(k)!r} (this code: {ours.get(k)!r})" for k in changed)
+  changed = rundir.changed_fields(cfg, ours)
+  if changed:  # a value this sweep asks for as it was typed; the others as this code resolves them
+    shown = lambda k: want[k] if want.get(k) is not None else ours.get(k)
+    return ", ".join(f"{k} {cfg.get(k)!r} (this {'sweep' if k in want else 'code'}: {shown(k)!r})"
+                     for k in changed)
   if (ver.get("cccjax"), ver.get("format")) != (cccjax.__version__, rundir.FORMAT_VERSION):
     return (f"cccjax {ver.get('cccjax')} format {ver.get('format')} (this code:"
             f" {cccjax.__version__} format {rundir.FORMAT_VERSION})")

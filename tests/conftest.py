@@ -165,6 +165,17 @@ def batches(ds, unl, cfg, step):
           placed(unl.take(rng.choice(len(unl), cfg.unlabeled_batch, replace=False))))
 
 
+def unresolved(config_json: dict, **given) -> dict:
+  """A config (`Config.to_json`) as versions before the resolved config wrote it: their four
+  optional scale fields as given (None: the scale's), none of the scale's other values."""
+  import dataclasses
+  from cccjax.config import Scale
+  optional = ("steps", "batch", "unlabeled_batch", "lr")
+  later = {f.name for f in dataclasses.fields(Scale)} - set(optional)
+  return {**{k: v for k, v in config_json.items() if k not in later},
+          **{k: given.get(k) for k in optional}}
+
+
 def finite(tree):
   import jax
   import numpy as np

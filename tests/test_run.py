@@ -13,6 +13,7 @@ import time
 
 import numpy as np
 import pytest
+from conftest import unresolved
 
 from cccjax import decoding, rundir
 from cccjax.errors import UsageError
@@ -494,17 +495,14 @@ def test_a_run_directory_with_another_schedule_is_refused(tmp_path):
   assert rundir.check_run_dir(str(tmp_path), rec(cfg(1200)))  # the same schedule: resumed
   with pytest.raises(UsageError, match=r"different config \(steps 1200 \(now: 700\)\)"):
     rundir.check_run_dir(str(tmp_path), rec(cfg()))
-  unresolved = {k: v for k, v in cfg(1200).items() if k not in (
-      "world", "horizon", "low_teacher_horizon", "route_len", "pretrain_steps", "eval_every",
-      "eval_batch", "model")}
-  unresolved.update(steps=None, batch=None, unlabeled_batch=None, lr=None)
-  write(rec(unresolved, schedule=dict(steps=1200, pretrain_steps=400)))  # an older version's
+  older = unresolved(cfg(1200))
+  write(rec(older, schedule=dict(steps=1200, pretrain_steps=400)))  # an older version's
   assert rundir.check_run_dir(str(tmp_path), rec(cfg(1200)))
   with pytest.raises(UsageError, match="steps 1200 .now: 700"):
     rundir.check_run_dir(str(tmp_path), rec(cfg()))
-  write(rec(unresolved))  # written before schedules were recorded: the scale's, as they read it
+  write(rec(older))  # written before schedules were recorded: the scale's, as they read it
   assert rundir.check_run_dir(str(tmp_path), rec(cfg()))
-  write(rec(dict(unresolved, hidden=64)))  # not a config of this version
+  write(rec(dict(older, hidden=64)))  # not a config of this version
   with pytest.raises(UsageError, match="field 'config' is not a config of this version"):
     rundir.check_run_dir(str(tmp_path), rec(cfg()))
 

@@ -5,6 +5,7 @@ import json
 
 import pytest
 
+from conftest import unresolved
 from test_convert_features import hdf5_store_of_the_world
 
 from experiments import sweep
@@ -157,12 +158,7 @@ def _unresolved_record(preset, scale, schedule=None, **settings):
   """A config.json as versions before the resolved config wrote it: None for the scale's values,
   none of the fields added since, the step counts (if any) in `schedule`."""
   record = json.loads(_record(preset, scale, **settings))
-  cfg = record["config"]
-  for name in ("steps", "batch", "unlabeled_batch", "lr"):
-    cfg[name] = settings.get(name)
-  for name in ("world", "horizon", "low_teacher_horizon", "route_len", "pretrain_steps",
-               "eval_every", "eval_batch", "model"):
-    del cfg[name]
+  record["config"] = unresolved(record["config"], **settings)
   if schedule:
     record["schedule"] = schedule
   return json.dumps(record)
