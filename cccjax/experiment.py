@@ -416,14 +416,14 @@ def restore_run(run: str, splits, which: str = "best", data_dir: str | None = No
                 features: str | None = None, cache_dir: str = DEFAULT_CACHE):
   """(cfg, ds, agents, state, root) rebuilt from a run directory alone: its config.json and
   the `which` checkpoint ("best" falls back to "latest" when no best was saved)."""
-  from cccjax import checkpoint, config as config_lib, train
+  from cccjax import checkpoint, train
   from cccjax.data import dataset as dataset_lib
+  from cccjax.data.jsonio import read_json
   path = os.path.join(run, "config.json")
   if not os.path.exists(path):
     raise UsageError(f"--run {run}: not a run directory (no config.json)")
-  with open(path) as f:
-    record = json.load(f)
-  cfg = config_lib.Config.from_json(record["config"])
+  record = read_json(path, UsageError, "no config.json")
+  cfg = rundir.recorded_config(record, path)
   root = data_dir or record["data"]["root"]
   features = features or record["data"]["features"]
   ds = dataset_lib.load_dataset(root, splits=list(dict.fromkeys(["train", *splits])),

@@ -17,6 +17,7 @@ import time
 
 import numpy as np
 
+from cccjax.data.jsonio import read_json
 from cccjax.errors import UsageError
 
 FORMAT_VERSION = 2  # 2: packed checkpoints (cccjax/checkpoint.py; format 1 ones still restore)
@@ -61,9 +62,8 @@ def check_run_dir(workdir: str, record: dict) -> bool:
   path = os.path.join(workdir, "config.json")
   if not os.path.exists(path):
     return False
-  with open(path) as f:
-    old = json.load(f)
-  was = recorded_config(old, path)
+  old = read_json(path, UsageError, "no config.json")
+  was = recorded_config(old, path).to_json()
   if was != record["config"]:
     raise UsageError(f"--workdir {workdir}: a run with a different config"
                      f" ({config_difference(was, record['config'])}); use another --workdir")
@@ -79,13 +79,13 @@ def check_run_dir(workdir: str, record: dict) -> bool:
   return True
 
 
-def recorded_config(record: dict, path: str) -> dict:
-  """A run record's config as this version writes it (`Config.to_json`). Records from before
-  the config was resolved hold None for the scale's values and their step counts in `schedule`
-  (none before that: then the scale's, as those runs read them)."""
+def recorded_config(record: dict, path: str):
+  """The `Config` of a run record (config.json at `path`). Records from before the config was
+  resolved hold None for the scale's values and their step counts in `schedule` (none before
+  that: then the scale's, as those runs read them)."""
   from cccjax import config
   try:
-    return config.Config.from_json(record["config"], record.get("schedule")).to_json()
+    return config.Config.from_json(record["config"], record.get("schedule"))
   except (KeyError, TypeError, ValueError) as e:
     raise UsageError(f"{path}: field 'config' is not a config of this version ({e})") from None
 

@@ -109,7 +109,7 @@ def foreign_run(workdir: str, preset: str, seed: int, args) -> str | None:
   # Every setting, defaults and the scale's values included: a run from before a default
   # changed is not this sweep's.
   ours = config_lib.make_config(**want).to_json()
-  cfg = rundir.recorded_config(record, os.path.join(workdir, "config.json"))
+  cfg = rundir.recorded_config(record, os.path.join(workdir, "config.json")).to_json()
   changed = rundir.changed_fields(cfg, ours)
   if changed:  # a value this sweep asks for as it was typed; the others as this code resolves them
     shown = lambda k: want[k] if want.get(k) is not None else ours.get(k)

@@ -505,6 +505,9 @@ def test_a_run_directory_with_another_schedule_is_refused(tmp_path):
   write(rec(dict(older, hidden=64)))  # not a config of this version
   with pytest.raises(UsageError, match="field 'config' is not a config of this version"):
     rundir.check_run_dir(str(tmp_path), rec(cfg()))
+  (tmp_path / "config.json").write_text('{"config": ')  # cut short
+  with pytest.raises(UsageError, match=r"config.json: malformed or truncated JSON"):
+    rundir.check_run_dir(str(tmp_path), rec(cfg()))
 
 
 def test_the_pretraining_is_the_scales_or_a_third_of_a_shortened_run():
