@@ -139,6 +139,13 @@ class Checkpoints:
     self.manager.save(step, args=ocp.args.StandardSave(pack(_to_tree(state))), force=True)
     self.manager.wait_until_finished()
 
+  def discard_after(self, step: int) -> None:
+    """Deletes the checkpoints of steps after `step`: those of a killed run past the step it
+    resumes from, which the resumed run saves again (a save of an existing step is refused)."""
+    for s in self.steps():
+      if s > step:
+        self.manager.delete(s)
+
   def _metadata(self, step: int) -> dict:
     meta = self.manager.item_metadata(step)
     return dict(getattr(meta, "tree", meta))

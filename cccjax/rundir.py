@@ -14,6 +14,7 @@ import os
 import platform
 import socket
 import time
+import warnings
 
 import numpy as np
 
@@ -37,14 +38,43 @@ def versions() -> dict:
 
 
 def device_info() -> dict:
+  """Where a run computes. `threads` (the CPUs this process may run on, which size XLA:CPU's
+  thread pool) and `cpu_model` (the code LLVM emits) change a run's floats in their last bits."""
   import jax
   from cccjax import hostmem, xla
   d = jax.devices()[0]
   return dict(platform=d.platform, kind=d.device_kind, count=jax.device_count(),
               processes=jax.process_count(),
-              cpu=platform.processor() or platform.machine(), cores=os.cpu_count(),
+              cpu=platform.processor() or platform.machine(), cpu_model=cpu_model(),
+              cores=os.cpu_count(), threads=len(os.sched_getaffinity(0)),
               xla_flags=os.environ.get("XLA_FLAGS", ""),
               compiler_options=xla.compiler_options(), huge_pages=hostmem.huge_pages_on())
+
+
+def cpu_model() -> str:
+  try:
+    with open("/proc/cpuinfo") as f:
+      for line in f:
+        if line.startswith("model name"):
+          return line.split(":", 1)[1].strip()
+  except OSError:
+    pass
+  return platform.processor() or platform.machine()
+
+
+# What a run's floats depend on besides its config and data (bitwise resume needs them equal).
+NUMERICS = (("versions", "jax"), ("versions", "jaxlib"), ("device", "platform"),
+            ("device", "kind"), ("device", "count"), ("device", "processes"),
+            ("device", "cpu_model"), ("device", "threads"), ("device", "xla_flags"),
+            ("device", "compiler_options"))
+
+
+def numerics_difference(was: dict, now: dict) -> str:
+  """Where two run records' machines or compilers differ in what changes floats, as
+  `field recorded (now: value)`; fields an older record lacks are not compared."""
+  diffs = [f"{k} {was[g][k]!r} (now: {now.get(g, {}).get(k)!r})" for g, k in NUMERICS
+           if k in was.get(g, {}) and was[g][k] != now.get(g, {}).get(k)]
+  return ", ".join(diffs)
 
 
 def refuse_foreign_dir(workdir: str) -> None:
@@ -76,6 +106,10 @@ def check_run_dir(workdir: str, record: dict) -> bool:
       old["versions"]["cccjax"] != record["versions"]["cccjax"]:
     raise UsageError(f"--workdir {workdir}: written by cccjax {old['versions']['cccjax']}"
                      f" (format {old['versions']['format']}); this is {record['versions']['cccjax']}")
+  if numerics := numerics_difference(old, record):
+    warnings.warn(f"--workdir {workdir}: resuming with another machine or compiler ({numerics}):"
+                  " the run goes on, but its floats will differ in their last bits from an"
+                  " uninterrupted run's (README, Reproducibility)", stacklevel=2)
   return True
 
 

@@ -5,11 +5,13 @@ import argparse
 import dataclasses
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
 import sys
 import time
+import warnings
 
 import numpy as np
 import pytest
@@ -147,6 +149,10 @@ def test_resume_after_sigkill_is_bitwise_identical(uninterrupted, tiny_world_dir
   assert rundir.read_lock_holder(str(workdir / rundir.LOCK_FILE))["pid"] == proc.pid
   steps_at_kill = sorted(int(p.name) for p in ckpt.iterdir() if p.name.isdigit())
   assert steps_at_kill and steps_at_kill[-1] < STEPS
+  # A kill between an evaluation's best save and its latest save leaves a best checkpoint
+  # ahead of the resumed step: planted here (any checkpoint of that step will do). The resumed
+  # run must neither refuse to save that step again nor score it as its best.
+  shutil.copytree(ref / "ckpt" / str(STEPS), workdir / "ckpt_best" / str(STEPS))
   out = _run(_cmd(workdir, tiny_world_dir, base / "cache"))
   assert out.returncode == 0, out.stderr[-3000:]
   assert "resuming" in out.stdout
@@ -508,6 +514,24 @@ def test_a_run_directory_with_another_schedule_is_refused(tmp_path):
   (tmp_path / "config.json").write_text('{"config": ')  # cut short
   with pytest.raises(UsageError, match=r"config.json: malformed or truncated JSON"):
     rundir.check_run_dir(str(tmp_path), rec(cfg()))
+
+
+def test_a_resume_on_another_machine_or_compiler_warns_and_goes_on(tmp_path):
+  """XLA:CPU's floats depend on the thread count and the CPU model (a smoke sf_ccc run pinned to
+  one core differs from one on two in the 7th digit at its first CCC step): such a resume is
+  allowed, and warned of, naming what differs."""
+  from cccjax import config
+  rec = dict(config=config.make_config("sf_ccc", "cpu").to_json(), data={}, feature_dim=64,
+             versions=rundir.versions(), device=rundir.device_info())
+  (tmp_path / "config.json").write_text(json.dumps(rec))
+  with warnings.catch_warnings():
+    warnings.simplefilter("error")  # the same machine: no warning
+    assert rundir.check_run_dir(str(tmp_path), rec)
+  was = dict(rec, device=dict(rec["device"], threads=rec["device"]["threads"] + 1))
+  (tmp_path / "config.json").write_text(json.dumps(was))
+  with pytest.warns(UserWarning, match=rf"another machine or compiler \(threads "
+                    rf"{rec['device']['threads'] + 1} \(now: {rec['device']['threads']}\)\)"):
+    assert rundir.check_run_dir(str(tmp_path), rec)
 
 
 def test_the_pretraining_is_the_scales_or_a_third_of_a_shortened_run():
