@@ -39,33 +39,29 @@ def versions() -> dict:
 
 def device_info() -> dict:
   """Where a run computes. `threads` (the CPUs this process may run on, which size XLA:CPU's
-  thread pool) and `cpu_model` (the code LLVM emits) change a run's floats in their last bits."""
+  thread pool) and `cpu_target` (a digest of the CPU's model and instruction set, for which
+  LLVM emits its code) change a run's floats in their last bits."""
   import jax
   from cccjax import hostmem, xla
   d = jax.devices()[0]
   return dict(platform=d.platform, kind=d.device_kind, count=jax.device_count(),
               processes=jax.process_count(),
-              cpu=platform.processor() or platform.machine(), cpu_model=cpu_model(),
+              cpu=platform.processor() or platform.machine(), cpu_model=cpu_model(), cpu_target=xla.cpu_target(),
               cores=os.cpu_count(), threads=len(os.sched_getaffinity(0)),
               xla_flags=os.environ.get("XLA_FLAGS", ""),
               compiler_options=xla.compiler_options(), huge_pages=hostmem.huge_pages_on())
 
 
 def cpu_model() -> str:
-  try:
-    with open("/proc/cpuinfo") as f:
-      for line in f:
-        if line.startswith("model name"):
-          return line.split(":", 1)[1].strip()
-  except OSError:
-    pass
-  return platform.processor() or platform.machine()
+  from cccjax import xla
+  c = xla.cpu_info()
+  return f"{c['model']} (family/model {c['family_model']})"
 
 
 # What a run's floats depend on besides its config and data (bitwise resume needs them equal).
 NUMERICS = (("versions", "jax"), ("versions", "jaxlib"), ("device", "platform"),
             ("device", "kind"), ("device", "count"), ("device", "processes"),
-            ("device", "cpu_model"), ("device", "threads"), ("device", "xla_flags"),
+            ("device", "cpu_target"), ("device", "threads"), ("device", "xla_flags"),
             ("device", "compiler_options"))
 
 

@@ -17,7 +17,7 @@ import json
 import os
 import sys
 
-from cccjax import decoding, experiment
+from cccjax import decoding, experiment, xla
 from experiments.cli import DEFAULT_CACHE, UsageError, int_at_least
 
 
@@ -73,6 +73,7 @@ def markdown(rows: list[dict]) -> str:
 
 def main(argv=None) -> int:
   args = parse_args(argv)
+  xla.use_compilation_cache(args.cache_dir)
   try:
     rows = [r for run in args.runs for r in rows_of_run(run, args)]
   except (UsageError, ValueError, FileNotFoundError) as err:

@@ -160,6 +160,7 @@ def main(argv=None) -> int:
   p.add_argument("--out", help="JSON file to write")
   p.add_argument("--cache_dir", default=DEFAULT_CACHE)
   args = p.parse_args(argv)
+  xla.use_compilation_cache(args.cache_dir)
   try:
     r = probe(args.run, args.batches, args.checkpoint, args.cache_dir)
   except (UsageError, FileNotFoundError) as err:

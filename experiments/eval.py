@@ -36,7 +36,7 @@ import sys
 import jax
 import numpy as np
 
-from cccjax import decoding, evaluate, experiment, metrics, models, sim, walkers
+from cccjax import decoding, evaluate, experiment, metrics, models, sim, walkers, xla
 from cccjax.data import dataset as dataset_lib
 from cccjax.data.jsonio import write_json
 from experiments.cli import DEFAULT_CACHE, UsageError, int_at_least, unit_float
@@ -158,6 +158,7 @@ def evaluate_run(args) -> dict | None:
 
 def main(argv=None) -> int:
   args = parse_args(argv)
+  xla.use_compilation_cache(args.cache_dir)  # the run's programs, where it compiled them here
   try:
     if args.run:
       from cccjax import text_metrics

@@ -37,7 +37,9 @@ def parse_args(argv):
   p.add_argument("--workdir", help="run directory (default: runs/<preset>-<scale>-seed<seed>)")
   p.add_argument("--steps", type=int, help="training steps (default: the scale's)")
   p.add_argument("--ckpt_every", type=int_at_least(1), help="steps between checkpoints (default: min(eval, 200))")
-  p.add_argument("--cache_dir", default=DEFAULT_CACHE)
+  p.add_argument("--cache_dir", default=DEFAULT_CACHE,
+                 help="synthetic worlds, parsed graphs and compiled programs (xla/; a later run"
+                      " of the same programs loads them; CCCJAX_COMPILE_CACHE=0: off)")
   p.add_argument("--set", nargs="*", default=[], metavar="FIELD=VALUE",
                  help="config overrides, e.g. --set lr=3e-4 w_cycle=0.5")
   p.add_argument("--aug", metavar="FILE", help="also train the follower on an augmentation file"
@@ -66,12 +68,13 @@ def distributed_args(args) -> dict | None:
 
 
 def train(args) -> None:
-  from cccjax import experiment
+  from cccjax import experiment, xla
   dist = distributed_args(args)
   if dist is not None:  # before anything asks jax for its devices
     import jax
     jax.distributed.initialize(**dist)
   cfg = build_config(args.preset, args.scale, args.seed, args.steps, args.set)
+  xla.use_compilation_cache(args.cache_dir)
   data = experiment.resolve_data(args.data, args.data_dir, args.features, args.world_seed,
                                  cfg.world, args.cache_dir)
   if args.aug:

@@ -129,7 +129,8 @@ def train_one(args, preset: str, seed: int, workdir: str) -> dict:
           " was overwritten (use another --out)", file=sys.stderr)
     raise SystemExit(2)
   if not os.path.exists(path):
-    from cccjax import experiment
+    from cccjax import experiment, xla
+    xla.use_compilation_cache(args.cache_dir)  # a preset's programs compile for its first seed only
 
     def train():
       cfg = build_config(preset, args.scale, seed, args.steps, sets_of(args.set, preset))

@@ -16,16 +16,10 @@ def machine() -> dict:
   import flax
   import jax
   import jaxlib
-  info = dict(cpu=platform.processor() or platform.machine(), cores=os.cpu_count())
-  try:
-    with open("/proc/cpuinfo") as f:
-      fields = dict(l.split(":", 1) for l in f.read().split("\n\n")[0].splitlines() if ":" in l)
-    fields = {k.strip(): v.strip() for k, v in fields.items()}
-    info["cpu"] = fields.get("model name", info["cpu"])
-    info["cpu_family_model"] = f"{fields.get('cpu family')}/{fields.get('model')}"
-    info["avx512"] = "avx512f" in fields.get("flags", "").split()
-  except OSError:
-    pass
+  from cccjax import xla
+  c = xla.cpu_info()
+  info = dict(cpu=c["model"], cores=os.cpu_count(), cpu_family_model=c["family_model"],
+              avx512="avx512f" in c["flags"].split())
   try:
     info["loadavg_1m"] = os.getloadavg()[0]
   except OSError:
