@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import os
 import platform
+import warnings
 
 import jax
 
@@ -42,7 +43,11 @@ def use_compilation_cache(cache_dir: str) -> str | None:
   # One directory per CPU model and instruction set: a home directory shared by machines of
   # other CPUs never hands one a program built for another's instructions.
   path = os.path.join(cache_dir, "xla", cpu_target())
-  os.makedirs(path, exist_ok=True)
+  try:
+    os.makedirs(path, exist_ok=True)
+  except OSError as e:  # an optimisation only: the run goes on compiling
+    warnings.warn(f"compiled programs will not be kept in {path} ({e})", stacklevel=2)
+    return None
   jax.config.update("jax_compilation_cache_dir", path)
   return path
 

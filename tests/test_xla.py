@@ -54,3 +54,9 @@ def test_a_second_process_loads_its_programs_from_the_compilation_cache(tmp_path
   assert second == first  # the same bits
   assert run(CCCJAX_COMPILE_CACHE="0")["used"] is None
   assert run(JAX_COMPILATION_CACHE_DIR=str(tmp_path / "mine"))["used"] == str(tmp_path / "mine")
+  (tmp_path / "file").write_text("")  # a cache_dir that cannot hold a directory: warned, off
+  script_under_file = script.replace("sys.argv[1]", repr(str(tmp_path / "file")))
+  out = subprocess.run([sys.executable, "-c", script_under_file], env=env, capture_output=True,
+                       text=True, check=True)
+  assert json.loads(out.stdout.splitlines()[-1])["used"] is None
+  assert "compiled programs will not be kept" in out.stderr
