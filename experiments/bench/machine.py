@@ -28,7 +28,9 @@ def machine() -> dict:
   return dict(info, platform=d.platform, device=d.device_kind, device_count=jax.device_count(),
               jax=jax.__version__, jaxlib=jaxlib.__version__, flax=flax.__version__,
               xla_flags=os.environ.get("XLA_FLAGS", ""), python=platform.python_version(),
-              huge_pages=hostmem.huge_pages_on())
+              huge_pages=hostmem.huge_pages_on(),
+              # set (JAX_COMPILATION_CACHE_DIR): compiles found there are loads, not compiles
+              compilation_cache=jax.config.jax_compilation_cache_dir)
 
 
 def peak_rss_mb() -> float:
