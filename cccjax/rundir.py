@@ -104,7 +104,7 @@ def check_run_dir(workdir: str, record: dict) -> bool:
                      f" (format {old['versions']['format']}); this is {record['versions']['cccjax']}")
   if numerics := numerics_difference(old, record):
     warnings.warn(f"--workdir {workdir}: resuming with another machine or compiler ({numerics}):"
-                  " the run goes on, but its floats will differ in their last bits from an"
+                  " the run goes on, but its floats may differ in their last bits from an"
                   " uninterrupted run's (README, Reproducibility)", stacklevel=2)
   return True
 
