@@ -46,8 +46,9 @@ def device_info() -> dict:
   d = jax.devices()[0]
   return dict(platform=d.platform, kind=d.device_kind, count=jax.device_count(),
               processes=jax.process_count(),
-              cpu=platform.processor() or platform.machine(), cpu_model=cpu_model(), cpu_target=xla.cpu_target(),
-              cores=os.cpu_count(), threads=len(os.sched_getaffinity(0)),
+              cpu=platform.processor() or platform.machine(), cpu_model=cpu_model(),
+              cpu_target=xla.cpu_target(), cores=os.cpu_count(),
+              threads=len(os.sched_getaffinity(0)),
               xla_flags=os.environ.get("XLA_FLAGS", ""),
               compiler_options=xla.compiler_options(), huge_pages=hostmem.huge_pages_on())
 
@@ -103,7 +104,8 @@ def check_run_dir(workdir: str, record: dict) -> bool:
     raise UsageError(f"--workdir {workdir}: written by cccjax {old['versions']['cccjax']}"
                      f" (format {old['versions']['format']}); this is {record['versions']['cccjax']}")
   if numerics := numerics_difference(old, record):
-    warnings.warn(f"--workdir {workdir}: resuming with another machine or compiler ({numerics}):"
+    warnings.warn(f"--workdir {workdir}: resuming with another machine or compiler"
+                  f" ({numerics}):"
                   " the run goes on, but its floats may differ in their last bits from an"
                   " uninterrupted run's (README, Reproducibility)", stacklevel=2)
   return True
