@@ -48,9 +48,17 @@ def device_info() -> dict:
               processes=jax.process_count(),
               cpu=platform.processor() or platform.machine(), cpu_model=cpu_model(),
               cpu_target=xla.cpu_target(), cores=os.cpu_count(),
-              threads=len(os.sched_getaffinity(0)),
+              threads=usable_cpus(),
               xla_flags=os.environ.get("XLA_FLAGS", ""),
               compiler_options=xla.compiler_options(), huge_pages=hostmem.huge_pages_on())
+
+
+def usable_cpus() -> int:
+  """The CPUs this process may run on (its affinity mask where the OS has one, e.g. under
+  taskset); elsewhere all of them."""
+  if hasattr(os, "sched_getaffinity"):  # Linux; not macOS
+    return len(os.sched_getaffinity(0))
+  return os.cpu_count() or 1
 
 
 def cpu_model() -> str:

@@ -52,7 +52,6 @@ def use_compilation_cache(cache_dir: str) -> str | None:
   return path
 
 
-
 def cpu_info() -> dict:
   """The CPU's model name, family/model and instruction-set flags (Linux's /proc/cpuinfo, its
   first processor; elsewhere the processor's name): the code LLVM emits depends on them."""
@@ -60,8 +59,8 @@ def cpu_info() -> dict:
   try:
     with open("/proc/cpuinfo") as f:
       first = f.read().split("\n\n")[0]
-    fields = {k.strip(): v.strip() for k, _, v in
-              (line.partition(":") for line in first.splitlines()) if _}
+    pairs = [line.split(":", 1) for line in first.splitlines() if ":" in line]
+    fields = {k.strip(): v.strip() for k, v in pairs}
   except OSError:
     pass
   return dict(model=fields.get("model name") or platform.processor() or platform.machine(),
