@@ -172,9 +172,10 @@ def _train_holding(cfg, data, mesh, workdir, t_start, *, cache_dir, ckpt_every, 
   restored = latest.resume(train_lib.state_template(cfg, agents)) if resuming else None
   state = train_lib.init_state(cfg, agents, mesh=mesh) if restored is None else restored
   start = int(state.step)
-  # A run killed between its best checkpoint's save and the latest's left a best one ahead of
-  # the step it resumes from; the resumed run reaches that evaluation again and saves it anew.
-  best.discard_after(start)
+  # Checkpoints ahead of the step resumed from (a best one saved just before the kill, a latest
+  # one that did not restore) are saved anew when the run reaches them again.
+  for store in (latest, best):
+    store.discard_after(start)
   log = rundir.MetricsLog(os.path.join(workdir, "metrics.jsonl"), keep_until=start, writer=primary,
                    tensorboard_dir=os.path.join(workdir, "tensorboard") if tensorboard else None)
   best_sr = max([r["val_unseen"]["sr"] for r in log.rows if r["kind"] == "eval"], default=-1.0)

@@ -115,4 +115,3 @@ def test_a_checkpoint_with_untyped_reward_baselines_restores_into_the_typed_ones
     np.testing.assert_array_equal(np.asarray(getattr(bl, name).count), values[count])
   for x, y in zip(_leaves(back.params), _leaves(old.params), strict=True):
     np.testing.assert_array_equal(x, y)
-

@@ -328,7 +328,8 @@ def test_converted_store_of_every_real_scan_trains_a_run(tmp_path, capsys, r2r_d
   run = tmp_path / "run"
   rc = run_cli.main(["--preset", "sf_base", "--scale", "smoke", "--steps", "4", "--data", "r2r",
                      "--data_dir", r2r_dir, "--features", store, "--workdir", str(run),
-                     "--cache_dir", str(tmp_path / "cache"), "--no-progress", "--set", "eval_batch=256"])
+                     "--cache_dir", str(tmp_path / "cache"), "--no-progress",
+                     "--set", "eval_batch=256"])
   assert rc == 0
   record = json.loads((run / "config.json").read_text())
   assert record["feature_dim"] == 8 and record["data"]["features"] == store

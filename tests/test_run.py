@@ -153,6 +153,12 @@ def test_resume_after_sigkill_is_bitwise_identical(uninterrupted, tiny_world_dir
   # ahead of the resumed step: planted here (any checkpoint of that step will do). The resumed
   # run must neither refuse to save that step again nor score it as its best.
   shutil.copytree(ref / "ckpt" / str(STEPS), workdir / "ckpt_best" / str(STEPS))
+  # And a latest checkpoint ahead that does not restore (its arrays cut short): the run falls
+  # back to the one before, warned, and must save that step again when it reaches it.
+  shutil.copytree(ref / "ckpt" / str(STEPS), ckpt / str(STEPS))
+  for f in (ckpt / str(STEPS)).rglob("*"):
+    if f.is_file() and f.stat().st_size > 1000:
+      f.write_bytes(b"")
   out = _run(_cmd(workdir, tiny_world_dir, base / "cache"))
   assert out.returncode == 0, out.stderr[-3000:]
   assert "resuming" in out.stdout
@@ -567,7 +573,9 @@ def test_a_config_holds_every_value_of_its_scale_resolved():
   assert wide.model_config(10).hidden == 64 and isinstance(wide.model["dropout"], float)
   assert config.Config.from_json(json.loads(json.dumps(wide.to_json()))) == wide
   assert hash(wide) == hash(config.Config.from_json(wide.to_json()))  # a static jit argument
-  for bad, named in ((dict(steps="two"), "steps='two'"), (dict(model=dict(hidden=0)), "model.hidden=0"),
-                     (dict(model=dict(depth=2)), "not depth"), (dict(world="huge"), "world='huge'")):
+  for bad, named in ((dict(steps="two"), "steps='two'"),
+                     (dict(model=dict(hidden=0)), "model.hidden=0"),
+                     (dict(model=dict(depth=2)), "not depth"),
+                     (dict(world="huge"), "world='huge'")):
     with pytest.raises(config.ConfigError, match=named):  # from Python too: named, not a TypeError
       config.make_config("sf_ccc", "cpu", **bad)

@@ -29,7 +29,7 @@ def machine_line(m: dict) -> str:
           f"{', AVX-512' if m.get('avx512') else ''}), {m['cores']} cores, {m['device']};"
           f" jax {m['jax']}, jaxlib {m['jaxlib']}, flax {m['flax']}"
           f"{'; huge pages' if m.get('huge_pages') else ''}"
-          f"{'; compilation cache ' + m['compilation_cache'] if m.get('compilation_cache') else ''}")
+          + (f"; compilation cache {m['compilation_cache']}" if m.get("compilation_cache") else ""))
 
 
 def _f(v, fmt="{:.2f}"):
