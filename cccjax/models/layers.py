@@ -337,16 +337,18 @@ def run_lstms(weights, states, xs: jax.Array, mask: jax.Array, reverse):
   # xs: (B, L, I) float32; mask: (B, L) bool, True on a prefix of each row.
   # Returns D final states and D outputs (B, L, H).
   D = len(weights)
+  (B, L, I) = xs.shape
   flip = lambda x, d: reverse_valid(x, mask) if reverse[d] else x  # batch-major
-  x = jnp.stack([jnp.moveaxis(flip(xs, d), 1, 0) for d in range(D)], 1)  # (L, D, B, I)
   m = mask.T[:, None, :, None]  # (L, 1, B, 1): the same for every direction
-  w_in = jnp.stack([w[0] for w in weights])  # (D, I, 4H)
   w_h = jnp.stack([w[1] for w in weights])  # (D, H, 4H)
   bias = jnp.stack([w[2] for w in weights])[:, None]  # (D, 1, 4H)
 
-  # The input projections of every step in one matmul, out of the loop: inside it they were a
-  # small matmul per step, forward, recomputed and backward (docs/performance.md).
-  xw = jnp.einsum("ldbi,dik->ldbk", x, w_in)  # (L, D, B, 4H)
+  # The input projections of every step out of the loop (inside it they were a small matmul per
+  # step, forward, recomputed and backward), each direction's as one 2-D matmul over its
+  # time-major rows: as one einsum over (L, D, B, I) its weight gradient was a batched dot with
+  # the batch axis inside, several times slower on CPU with its transposes (docs/performance.md).
+  xw = jnp.stack([(jnp.moveaxis(flip(xs, d), 1, 0).reshape(L * B, I) @ weights[d][0])
+                  .reshape(L, B, -1) for d in range(D)], 1)  # (L, D, B, 4H)
 
   def cell(carry, inp):
     c, h = carry
@@ -496,15 +498,24 @@ class SoftDotAttention(nn.Module):
   @nn.compact
   def __call__(self, query: jax.Array, ctx: jax.Array,
                mask: jax.Array | None = None) -> Attended:
-    # query: (..., Q) float32; ctx: (..., N, C) float32; mask: (..., N) bool or None
+    # query: (..., Q) float32; ctx: (..., N, C) float32; mask: (..., N) bool or None.
+    # Or query (..., L, Q) with ctx (..., N, C) of the same rank: all L queries read one ctx
+    # (a batched matmul, where a ctx broadcast over L was an (..., L, N, C) array and its
+    # gradient a sum over L).
+    shared = ctx.ndim == query.ndim
     if self.key_dim is None:
       keys, key_angles = ctx, self.angles
     else:
       keys, key_angles = Dense(self.key_dim, self.angles, name="key")(ctx), ()
     target = Dense(keys.shape[-1], angles_out=key_angles, use_bias=False, name="w_in")(query)
-    scores = jnp.einsum("...nc,...c->...n", keys, target)
-    weights = masked_softmax(scores, mask)
-    context = jnp.einsum("...n,...nc->...c", weights, ctx)
+    if shared:
+      scores = jnp.einsum("...nc,...lc->...ln", keys, target)
+      weights = masked_softmax(scores, None if mask is None else mask[..., None, :])
+      context = jnp.einsum("...ln,...nc->...lc", weights, ctx)
+    else:
+      scores = jnp.einsum("...nc,...c->...n", keys, target)
+      weights = masked_softmax(scores, mask)
+      context = jnp.einsum("...n,...nc->...c", weights, ctx)
     h_tilde = None
     if self.tilde:
       h_tilde = jnp.tanh(Dense(query.shape[-1], self.angles, use_bias=False, name="w_out")(

@@ -70,9 +70,9 @@ class SpeakerModule(nn.Module):
   def _readout(self, h: jax.Array, memory: jax.Array, mem_mask: jax.Array, keys, position,
                row=0):
     # h: (B, T, H) decoder LSTM outputs -> logits (B, T, V); every position attends over the
-    # same memory (the einsums broadcast).
+    # same memory (SoftDotAttention's shared context).
     h = self._drop(h, keys, 1, position, row)
-    x = self.mem_att(h, memory[:, None], mem_mask[:, None]).h_tilde
+    x = self.mem_att(h, memory, mem_mask).h_tilde
     return self.proj(self._drop(x, keys, 2, position, row))
 
   def decode_step(self, carry: LSTMState, prev_token: jax.Array, memory: jax.Array,
