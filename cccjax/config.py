@@ -225,13 +225,15 @@ class Config:
   il_weight_aug: float = 1.0  # BT augmentation (EnvDrop: 0.6 with rcm)
   w_cycle: float = 1.0
   w_cf_task: float = 1.0
-  # Eq. 12's weight on L_ℓ2 as RMS (losses.creator_l2). Choice (measured, README): 2.5; at 1 the
-  # follower's IL on Ē outpushed it on every view and λ drifted towards keep-everything.
-  w_l2: float = 2.5
+  # Eq. 12's weights (paper: 1 and 1). Choice (measured, docs/results.md, The creator's weights):
+  # L_ℓ2 (RMS, losses.creator_l2) at 3.5 and L_adv at 0.3. At L_ℓ2 1 the follower's IL on Ē
+  # outpushed it on every view and λ drifted towards keep-everything; at L_adv 1 a creator that
+  # fooled d for hundreds of steps did so by keeping views, and lost the landmarks' ranking.
+  w_l2: float = 3.5
   # "rms" (Eq. 12's norm, per view); "mean": mean λ, whose push is the same on every view where
   # the RMS's grows with λ_k (losses.creator_l2).
   l2_form: str = "rms"
-  w_adv: float = 1.0
+  w_adv: float = 0.3
   adv_form: str = "minimax"  # or "nonsaturating": -log d(V̄) (losses.creator_adv)
   # or "paper": λ's logit as Eq. 11 writes it; "words": also each view's best word (models/creator.py)
   creator_logit: str = "centred"

@@ -135,7 +135,7 @@ def test_a_run_from_before_a_default_changed_is_refused(tmp_path):
   (run_dir / "config.json").write_text(_record("sf_ccc", "lowres3"))
   assert sweep.foreign_run(str(run_dir), "sf_ccc", 0, args) is None
   (run_dir / "config.json").write_text(_record("sf_ccc", "lowres3", w_l2=1.0))
-  assert "w_l2 1.0 (this code: 2.5)" in sweep.foreign_run(str(run_dir), "sf_ccc", 0, args)
+  assert "w_l2 1.0 (this code: 3.5)" in sweep.foreign_run(str(run_dir), "sf_ccc", 0, args)
   (run_dir / "config.json").write_text(_record("sf_ccc", "lowres3", l2_form="mean"))
   assert "l2_form 'mean' (this code: 'rms')" in sweep.foreign_run(str(run_dir), "sf_ccc", 0, args)
 
