@@ -191,6 +191,13 @@ SCALE_SETTINGS["lowres2"] = dataclasses.replace(SCALE_SETTINGS["lowres"], world=
 SCALE_SETTINGS["lowres3"] = dataclasses.replace(SCALE_SETTINGS["lowres"], world="lowres3")
 
 
+# Read only where the method makes a counterfactual scene: the creator's and discriminator's
+# losses and the weight of the terms on Ē (the creator's parameter layout, creator_logit, is in
+# every state, so it is not among them).
+COUNTERFACTUAL_ONLY = ("w_cf_task", "w_l2", "l2_form", "w_adv", "adv_form", "creator_mix",
+                       "w_disc", "w_disc_mismatch", "disc_loss")
+
+
 @dataclasses.dataclass(frozen=True)
 class Config:
   """Everything a run needs besides the data, resolved: each field of the scale table (`Scale`)
@@ -313,6 +320,11 @@ class Config:
 
   def to_json(self) -> dict[str, Any]:
     return {**dataclasses.asdict(self), "model": dict(self.model)}
+
+  def unread_fields(self) -> tuple[str, ...]:
+    """Fields this run never reads: without a counterfactual, COUNTERFACTUAL_ONLY (a baseline
+    trained before a creator default changed is the same run)."""
+    return () if self.method.counterfactual else COUNTERFACTUAL_ONLY
 
   @staticmethod
   def from_json(d: Mapping[str, Any], schedule: Mapping[str, int] | None = None) -> "Config":

@@ -99,7 +99,7 @@ def check_run_dir(workdir: str, record: dict) -> bool:
     return False
   old = read_json(path, UsageError, "no config.json")
   was = recorded_config(old, path).to_json()
-  if was != record["config"]:
+  if changed_fields(was, record["config"]):
     raise UsageError(f"--workdir {workdir}: a run with a different config"
                      f" ({config_difference(was, record['config'])}); use another --workdir")
   for key in ("data", "feature_dim"):
@@ -131,8 +131,11 @@ def recorded_config(record: dict, path: str):
 
 
 def changed_fields(was: dict, now: dict) -> list[str]:
-  """The fields two configs (`Config.to_json`) differ in, sorted."""
-  return sorted(k for k in set(was) | set(now) if was.get(k) != now.get(k))
+  """The fields two configs (`Config.to_json`) differ in, sorted, but those neither run reads
+  (`Config.unread_fields`)."""
+  from cccjax import config
+  unread = set.intersection(*(set(config.Config.from_json(c).unread_fields()) for c in (was, now)))
+  return sorted(k for k in (set(was) | set(now)) - unread if was.get(k) != now.get(k))
 
 
 def config_difference(was: dict, now: dict) -> str:

@@ -522,6 +522,20 @@ def test_a_run_directory_with_another_schedule_is_refused(tmp_path):
     rundir.check_run_dir(str(tmp_path), rec(cfg()))
 
 
+def test_a_baseline_resumes_across_a_change_of_the_creators_settings(tmp_path):
+  """A run without a creator never reads the creator's weights (`Config.unread_fields`): after
+  their defaults change it still resumes; a run with a creator is refused, naming them."""
+  from cccjax import config
+  rec = lambda preset, **fields: dict(
+      config=config.make_config(preset, "cpu", **fields).to_json(), data={}, feature_dim=64,
+      versions=dict(format=rundir.FORMAT_VERSION, cccjax="0.1.0"))
+  (tmp_path / "config.json").write_text(json.dumps(rec("sf_base", w_l2=1.0, w_adv=1.0)))
+  assert rundir.check_run_dir(str(tmp_path), rec("sf_base"))
+  (tmp_path / "config.json").write_text(json.dumps(rec("sf_ccc", w_l2=1.0, w_adv=1.0)))
+  with pytest.raises(UsageError, match=r"w_adv 1.0 \(now: 0.3\), w_l2 1.0 \(now: 3.5\)"):
+    rundir.check_run_dir(str(tmp_path), rec("sf_ccc"))
+
+
 def test_a_resume_on_another_machine_or_compiler_warns_and_goes_on(tmp_path):
   """XLA:CPU's floats depend on the thread count and the CPU model (a smoke sf_ccc run pinned to
   one core differs from one on two in the 7th digit at its first CCC step): such a resume is

@@ -138,6 +138,13 @@ def test_a_run_from_before_a_default_changed_is_refused(tmp_path):
   assert "w_l2 1.0 (this code: 3.5)" in sweep.foreign_run(str(run_dir), "sf_ccc", 0, args)
   (run_dir / "config.json").write_text(_record("sf_ccc", "lowres3", l2_form="mean"))
   assert "l2_form 'mean' (this code: 'rms')" in sweep.foreign_run(str(run_dir), "sf_ccc", 0, args)
+  # A baseline never reads the creator's settings: trained under other ones, it is the same run.
+  base_dir = tmp_path / "sf_base-seed0"
+  base_dir.mkdir()
+  (base_dir / "config.json").write_text(_record("sf_base", "lowres3", w_l2=1.0, w_adv=1.0))
+  assert sweep.foreign_run(str(base_dir), "sf_base", 0, args) is None
+  (base_dir / "config.json").write_text(_record("sf_base", "lowres3", w_l2=1.0, lr=3e-4))
+  assert sweep.foreign_run(str(base_dir), "sf_base", 0, args) == "lr 0.0003 (this code: 0.001)"
 
 
 def test_a_preset_prefixed_set_value_applies_to_that_preset_only(tmp_path):
