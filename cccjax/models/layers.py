@@ -337,7 +337,7 @@ def run_lstms(weights, states, xs: jax.Array, mask: jax.Array, reverse):
   # xs: (B, L, I) float32; mask: (B, L) bool, True on a prefix of each row.
   # Returns D final states and D outputs (B, L, H).
   D = len(weights)
-  (B, L, I) = xs.shape
+  B, L, I = xs.shape
   flip = lambda x, d: reverse_valid(x, mask) if reverse[d] else x  # batch-major
   m = mask.T[:, None, :, None]  # (L, 1, B, 1): the same for every direction
   w_h = jnp.stack([w[1] for w in weights])  # (D, H, 4H)
