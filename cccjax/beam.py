@@ -63,6 +63,7 @@ def search(follower, params, world: sim.World, batch: Batch, tokens, tok_mask, w
   rep = lambda x: jnp.repeat(x, W, axis=0)  # (B, ...) -> (B * W, ...), beams of an episode together
 
   ctx, ctx_mask, fs0 = follower.encode(params, tokens, tok_mask)
+  params = follower.prepare(params)  # the step's weights once, not once per step
   ctx, ctx_mask, fs0 = rep(ctx), rep(ctx_mask), jax.tree.map(rep, fs0)
   st0 = sim.reset(world, rep(batch.scan), rep(batch.start), rep(batch.heading),
                   rep(batch.goal))

@@ -158,6 +158,7 @@ def _follow(follower, params, world, batch, tokens, tok_mask, key, mode, horizon
   stop = LOW_STOP if low else K
   enc_key, key = jax.random.split(key)
   ctx, ctx_mask, fstate = follower.encode(params, tokens, tok_mask, enc_key, train)
+  params = follower.prepare(params)  # the step's weights once, not once per step
   st0 = sim.reset(world, batch.scan, batch.start, batch.heading, batch.goal)
   B = st0.node.shape[0]
 
@@ -284,6 +285,7 @@ def sample_paths(sampler: PathSampler, params, world: sim.World, batch: Batch, k
     target = jnp.asarray(batch.path_len, jnp.int32) - 1
     T = batch.path.shape[1] - 1
     st0 = sim.reset(world, batch.scan, batch.start, batch.heading, batch.start)
+    params = sampler.prepare(params)  # the step's weights once, not once per move
     B = st0.node.shape[0]
     prefix0 = jnp.broadcast_to(st0.node[:, None], (B, T + 1))
     left = moves_left(g, st0.scan, st0.node, T)

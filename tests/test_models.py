@@ -14,10 +14,10 @@ from cccjax import config, models, train
 from cccjax.constants import ANGLE_DIM, EOS, NUM_LOW_ACTIONS, NUM_VIEWS, PAD, UNK
 from cccjax.models import (LowInput, PanoInput, make_creator, make_discriminator, make_follower,
                            make_speaker, mix, rebuild_action, record_action)
-from cccjax.models.layers import (LSTM, Dense, Dropout, argmax, LSTMState, SeqEncoder, SoftDotAttention,
-                                  categorical, keep_mask, masked_max, masked_softmax, open_uniform,
-                                  reverse_valid, rngs_for, sequence_keep_mask, tile_angles,
-                                  zero_state)
+from cccjax.models.layers import (LSTM, SPLIT_VIEWS_FROM, Dense, Dropout, argmax, LSTMState,
+                                  SeqEncoder, SoftDotAttention, categorical, keep_mask, masked_max,
+                                  masked_softmax, open_uniform, reverse_valid, rngs_for,
+                                  sequence_keep_mask, tile_angles, zero_state)
 
 VOCAB = 12
 BOS = VOCAB - 1
@@ -320,6 +320,29 @@ def test_stored_angle_blocks_compute_what_envdrops_tiled_ones_do():
       close(a, b)
 
 
+def test_views_read_in_two_parts_compute_what_envdrops_tiled_layers_do():
+  """From SPLIT_VIEWS_FROM visual dims, Dense and SoftDotAttention read a view feature as its
+  visual and angle parts (two products, no concatenation): still EnvDrop's function."""
+  F = SPLIT_VIEWS_FROM
+  q, ctx = rand(1, (3, 8)), rand(2, (3, 9, F + ANGLE_DIM))
+  tiled = tile_angles(ctx, (F,))
+
+  def pairs(key):
+    p = Dense(7, angles_in=(F,)).init(key, ctx)
+    out = {"dense": (Dense(7, angles_in=(F,)).apply(p, ctx), nn.Dense(7).apply(p, tiled))}
+    for key_dim in (None, 4):
+      att, att_t = SoftDotAttention(key_dim, True, (F,)), SoftDotAttention(key_dim, True)
+      p = att.init(key, q, ctx)
+      got, want = att.apply(p, q, ctx), att_t.apply(p, q, tiled)
+      out[f"attention_{key_dim}"] = ((got.scores, got.h_tilde, tile_angles(got.context, (F,))),
+                                     (want.scores, want.h_tilde, want.context))
+    return out
+
+  for name, (got, want) in jax.jit(pairs)(jax.random.key(0)).items():
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+      close(a, b, tol=1e-4)
+
+
 def test_masked_helpers():
   x = jnp.array([[1, 2, 3, 0], [4, 5, 0, 0]])
   m = x != 0
@@ -370,6 +393,26 @@ def test_follower_shapes_and_masks(kind, feat_dim):
   assert np.all(lg[~m] == -np.inf) and np.all(np.isfinite(lg[m]))
   probs = np.asarray(jax.nn.softmax(logits, axis=-1))
   assert np.all(probs[~m] == 0.0) and np.allclose(probs.sum(-1), 1.0)
+
+
+@pytest.mark.parametrize("feat_dim", [5, SPLIT_VIEWS_FROM])
+@pytest.mark.parametrize("kind", KINDS)
+def test_prepared_weights_change_no_step_output_or_gradient(kind, feat_dim):
+  """A loop's steps read the weights `prepare` computed once (gates concatenated, angle rows
+  folded); the step's outputs and every parameter's gradient are those of the plain step."""
+  f, params = follower(kind, feat_dim)
+  toks, tm = tokens_padded(8)
+  obs = obs_for(kind, feat_dim)
+
+  def run(p, prep):
+    ctx, cm, st = f.encode(p, toks, tm)
+    st, logits, value = f.step(f.prepare(p) if prep else p, st, obs, ctx, cm, key(1), True)
+    return jnp.sum(jnp.where(jnp.isfinite(logits), logits, 0.0)) + value.sum() + st.lstm.h.sum()
+
+  both = jax.jit(lambda p: [jax.value_and_grad(run)(p, prep) for prep in (False, True)])
+  (v0, g0), (v1, g1) = both(params)
+  close(v0, v1)
+  jax.tree.map(close, g0, g1)  # a prepared weight's gradient reaches its parameters
 
 
 @pytest.mark.parametrize("kind", ["envdrop", "sf"])  # seq2seq has the same encoder as sf

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 from cccjax.constants import ANGLE_DIM, NUM_LOW_ACTIONS, NUM_VIEWS
 from cccjax.models.layers import (Critic, Dense, Dropout, FeatureDropout, LSTM, LSTMState, ModelConfig,
                                   SeqEncoder, SoftDotAttention, check_view_dim, env_drop,
-                                  masked_max, reverse_valid, rngs_for)
+                                  masked_max, prepare, reverse_valid, rngs_for)
 
 # Low-level input actions: the 6 real ones, then START and IGNORE (inputs only, A5).
 LOW_START = NUM_LOW_ACTIONS
@@ -246,6 +246,11 @@ class Follower:
   def init(self, rng: jax.Array):
     tokens = jnp.zeros((1, 2), jnp.int32)
     return self.module.init(rng, tokens, tokens == 0, self.dummy_obs(), method=_init_all)
+
+  def prepare(self, params):
+    """params with the step's weights computed once (layers.prepare), for a loop of steps."""
+    tokens = jnp.zeros((1, 2), jnp.int32)
+    return prepare(self.module, params, _init_all, tokens, tokens == 0, self.dummy_obs())
 
   def encode(self, params, tokens: jax.Array, tok_mask: jax.Array, rng: jax.Array | None = None,
              train: bool = False) -> tuple[jax.Array, jax.Array, FollowerState]:

@@ -54,6 +54,38 @@ def param_count(params) -> int:
 
 
 # --------------------------------------------------------------------------------------------------
+# Weights prepared once per loop
+#
+# Some layers compute their product's weights from their parameters (an LSTM concatenates its
+# gates' kernels, a layer reading angle blocks folds them). In a loop step that is a weight-sized
+# copy per step forward, again in remat's recomputation, and a split and pad of its gradient per
+# step backward: at 2048-d features a fifth of a rollout's time (docs/performance.md). `prepare`
+# computes them once before the loop; the steps read them from the PREPARED collection, and their
+# gradients reach the parameters through that one preparation.
+
+PREPARED = "prepared"
+
+
+def prepared(module: nn.Module, name: str, make: Callable):
+  """The weights `make()` computes from `module`'s parameters: read from the PREPARED collection
+  where `prepare` filled it, computed here otherwise (and stored while it is being filled)."""
+  if module.has_variable(PREPARED, name):
+    return module.get_variable(PREPARED, name)
+  value = make()
+  if not module.is_initializing() and module.is_mutable_collection(PREPARED):
+    module.put_variable(PREPARED, name, value)
+  return value
+
+
+def prepare(module: nn.Module, variables, method, *args) -> dict:
+  """`variables` with the PREPARED weights of every layer that `method(*args)` runs (any inputs
+  of the right sizes: only the weights are kept, the rest is dead code under jit). For a loop
+  whose steps apply `module` with these variables."""
+  _, filled = module.apply(variables, *args, method=method, mutable=[PREPARED])
+  return {**variables, **filled}
+
+
+# --------------------------------------------------------------------------------------------------
 # View features: concat(visual F dims, 4 angle values)
 #
 # EnvDrop repeats a view's 4 angle values 32 times (REFERENCE C8). Arrays here carry them once;
@@ -104,6 +136,19 @@ def tile_angles(x: jax.Array, angles: tuple[int, ...]) -> jax.Array:
   return jnp.concatenate(parts, -1)
 
 
+# Visual dims from which a layer reads a view feature as its visual and its angle part (a kernel
+# of rows split to match, two products): the feature is then never concatenated, which copies the
+# panorama at every rollout step. rcm_base paper-64 at 2048-d: 8% faster; at the cpu scale's 64
+# dims the extra products cost more than the copy (10% slower); docs/performance.md.
+SPLIT_VIEWS_FROM = 512
+
+
+def _visual_part(size: int, angles: tuple[int, ...]) -> int | None:
+  """The visual dims of an input of `size` whose only angle block is last, when split (above)."""
+  F = size - ANGLE_DIM
+  return F if angles == (F,) and F >= SPLIT_VIEWS_FROM else None
+
+
 class Dense(nn.Module):
   """nn.Dense (same parameter names, shapes and initialisers) for inputs and/or outputs that hold
   angle blocks in the stored layout: `angles_in` / `angles_out` are their stored offsets in the
@@ -120,13 +165,24 @@ class Dense(nn.Module):
   @nn.compact
   def __call__(self, x: jax.Array) -> jax.Array:
     shape = (nominal_size(x.shape[-1], self.angles_in), nominal_size(self.features, self.angles_out))
-    kernel = self.param("kernel", self.kernel_init, shape, jnp.float32)
-    kernel = fold_angles(fold_angles(kernel, self.angles_in, 0), self.angles_out, 1)
-    y = jax.lax.dot_general(x, kernel, (((x.ndim - 1,), (0,)), ((), ())))
-    if self.use_bias:
-      y = y + fold_angles(self.param("bias", self.bias_init, (shape[1],), jnp.float32),
-                          self.angles_out)
-    return y
+    split = _visual_part(x.shape[-1], self.angles_in)
+
+    def folded():
+      kernel = self.param("kernel", self.kernel_init, shape, jnp.float32)
+      kernel = fold_angles(fold_angles(kernel, self.angles_in, 0), self.angles_out, 1)
+      kernels = (kernel,) if split is None else (kernel[:split], kernel[split:])
+      if not self.use_bias:
+        return kernels
+      bias = self.param("bias", self.bias_init, (shape[1],), jnp.float32)
+      return kernels + (fold_angles(bias, self.angles_out),)
+
+    w = prepared(self, "folded", folded) if self.angles_in or self.angles_out else folded()
+    dot = lambda a, k: jax.lax.dot_general(a, k, (((a.ndim - 1,), (0,)), ((), ())))
+    if split is None:
+      y, w = dot(x, w[0]), w[1:]
+    else:
+      y, w = dot(x[..., :split], w[0]) + dot(x[..., split:], w[1]), w[2:]
+    return y + w[0] if self.use_bias else y
 
 
 def env_drop(x: jax.Array, feat_dim: int, env_mask: jax.Array) -> jax.Array:
@@ -249,12 +305,20 @@ class Dropout(nn.Module):
       return x
     if self.rate >= 1.0:
       raise ValueError(f"dropout rate must be below 1, got {self.rate}")
-    keep = keep_mask(self.make_rng("dropout"), x.shape, 1.0 - self.rate)
     scale = jnp.asarray(1.0 / (1.0 - self.rate), x.dtype)
     if self.feat_dim is None:
+      keep = keep_mask(self.make_rng("dropout"), x.shape, 1.0 - self.rate)
       return jnp.where(keep, x * scale, 0.0)
-    visual = jax.lax.broadcasted_iota(jnp.int32, x.shape, x.ndim - 1) < self.feat_dim
-    return jnp.where(visual, jnp.where(keep, x * scale, 0.0), x)
+    # The visual dims' entries of x's mask (the same bits), dropped before the angle dims are
+    # joined back: the layers that read views slice that concatenation away (Dense,
+    # SoftDotAttention), and XLA fuses the table gather, conversion and mask into one pass.
+    F = self.feat_dim
+    strides = [1]
+    for size in reversed(x.shape[1:]):
+      strides.insert(0, strides[0] * size)
+    bits = _hash_bits(self.make_rng("dropout"), x.shape[:-1] + (F,), strides=tuple(strides))
+    visual = jnp.where(bits < _threshold(1.0 - self.rate), x[..., :F] * scale, 0.0)
+    return jnp.concatenate([visual, x[..., F:]], -1)
 
 
 class FeatureDropout(nn.Module):
@@ -382,14 +446,13 @@ class LSTM(nn.Module):
   def __call__(self, state: LSTMState, x: jax.Array,
                mask: jax.Array | None = None) -> tuple[LSTMState, jax.Array]:
     # x: (B, I) float32; mask: (B,) bool or None
-    if self.angles_in:  # the folded input kernel: the cell's own call would want tiled inputs
-      w_in, w_h, b = self.weights(x.shape[-1])
-      new = LSTMState(*_lstm_gates(x @ w_in + state.h @ w_h + b, state.c))
-      out = new.h
-    else:
-      (c, h), out = self.cell(tuple(state), x)
-      new = LSTMState(c, h)
-    return _keep_masked(state, new, out, mask)
+    w_in, w_h, b = self.weights(x.shape[-1])
+    if self.angles_in:  # the folded input kernel (the cell's own call would want tiled inputs)
+      y = x @ w_in + state.h @ w_h + b
+    else:  # the cell's own sums, in its order: the same floats as nn.OptimizedLSTMCell
+      y = (state.h @ w_h + b) + x @ w_in
+    new = LSTMState(*_lstm_gates(y, state.c))
+    return _keep_masked(state, new, new.h, mask)
 
   def weights(self, in_dim: int) -> tuple[jax.Array, jax.Array, jax.Array]:
     """The cell's parameters as W_in (I, 4H), W_h (H, 4H), b (4H,), gates in the cell's order
@@ -398,9 +461,12 @@ class LSTM(nn.Module):
     if self.is_initializing():  # create them, as a first step would
       self.cell(tuple(zero_state(1, self.features)),
                 jnp.zeros((1, nominal_size(in_dim, self.angles_in)), jnp.float32))
-    p = self.cell.variables["params"]
-    cat = lambda pre, leaf: jnp.concatenate([p[f"{pre}{g}"][leaf] for g in "ifgo"], axis=-1)
-    return fold_angles(cat("i", "kernel"), self.angles_in), cat("h", "kernel"), cat("h", "bias")
+
+    def make():
+      p = self.cell.variables["params"]
+      cat = lambda pre, leaf: jnp.concatenate([p[f"{pre}{g}"][leaf] for g in "ifgo"], axis=-1)
+      return fold_angles(cat("i", "kernel"), self.angles_in), cat("h", "kernel"), cat("h", "bias")
+    return prepared(self, "weights", make)
 
   def scan(self, state: LSTMState, xs: jax.Array, mask: jax.Array,
            reverse: bool = False) -> tuple[LSTMState, jax.Array]:
@@ -508,14 +574,22 @@ class SoftDotAttention(nn.Module):
     else:
       keys, key_angles = Dense(self.key_dim, self.angles, name="key")(ctx), ()
     target = Dense(keys.shape[-1], angles_out=key_angles, use_bias=False, name="w_in")(query)
-    if shared:
-      scores = jnp.einsum("...nc,...lc->...ln", keys, target)
-      weights = masked_softmax(scores, None if mask is None else mask[..., None, :])
-      context = jnp.einsum("...ln,...nc->...lc", weights, ctx)
+    score, read = (("...nc,...lc->...ln", "...ln,...nc->...lc") if shared else
+                   ("...nc,...c->...n", "...n,...nc->...c"))
+    F = _visual_part(ctx.shape[-1], self.angles)
+    if F is not None and self.key_dim is None:
+      scores = (jnp.einsum(score, keys[..., :F], target[..., :F])
+                + jnp.einsum(score, keys[..., F:], target[..., F:]))
     else:
-      scores = jnp.einsum("...nc,...c->...n", keys, target)
-      weights = masked_softmax(scores, mask)
-      context = jnp.einsum("...n,...nc->...c", weights, ctx)
+      scores = jnp.einsum(score, keys, target)
+    if shared and mask is not None:
+      mask = mask[..., None, :]
+    weights = masked_softmax(scores, mask)
+    if F is None:
+      context = jnp.einsum(read, weights, ctx)
+    else:
+      context = jnp.concatenate([jnp.einsum(read, weights, ctx[..., :F]),
+                                 jnp.einsum(read, weights, ctx[..., F:])], -1)
     h_tilde = None
     if self.tilde:
       h_tilde = jnp.tanh(Dense(query.shape[-1], self.angles, use_bias=False, name="w_out")(

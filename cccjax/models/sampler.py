@@ -20,7 +20,7 @@ import jax.numpy as jnp
 from cccjax.constants import ANGLE_DIM, NUM_VIEWS
 from cccjax.models.follower import FollowerState, PanoInput, mask_logits, record_action
 from cccjax.models.layers import (LSTM, Dense, Dropout, FeatureDropout, ModelConfig,
-                                  SoftDotAttention, check_view_dim, rngs_for, zero_state)
+                                  SoftDotAttention, check_view_dim, prepare, rngs_for, zero_state)
 
 
 class SamplerModule(nn.Module):
@@ -64,6 +64,13 @@ class PathSampler:
     obs = PanoInput(jnp.zeros((1, NUM_VIEWS, d)), jnp.zeros((1, 2, d)), jnp.ones((1, 2), bool),
                   jnp.zeros((1, ANGLE_DIM)))
     return self.module.init(rng, self.start(1), obs, method="step")
+
+  def prepare(self, params):
+    """params with the step's weights computed once (layers.prepare), for a loop of moves."""
+    d = self.view_dim
+    obs = PanoInput(jnp.zeros((1, NUM_VIEWS, d)), jnp.zeros((1, 2, d)), jnp.ones((1, 2), bool),
+                    jnp.zeros((1, ANGLE_DIM)))
+    return prepare(self.module, params, "step", self.start(1), obs)
 
   def start(self, batch: int) -> FollowerState:
     """The state before the first move: zero LSTM state and no previous move."""

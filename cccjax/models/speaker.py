@@ -16,8 +16,8 @@ import jax.numpy as jnp
 
 from cccjax.constants import ANGLE_DIM, EOS, NUM_VIEWS, PAD, UNK
 from cccjax.models.layers import (Dropout, FeatureDropout, LSTM, LSTMState, ModelConfig, SeqEncoder,
-                                  SoftDotAttention, argmax, categorical, check_view_dim, rngs_for,
-                                  save_random_bits, sequence_dropout, skip_step, step_keys,
+                                  SoftDotAttention, argmax, categorical, check_view_dim, prepare,
+                                  rngs_for, save_random_bits, sequence_dropout, skip_step, step_keys,
                                   zero_state)
 
 
@@ -162,6 +162,13 @@ class Speaker:
     return self.module.init(rng, jnp.zeros((1, 1, NUM_VIEWS, d)), jnp.zeros((1, 1, d)),
                             jnp.ones((1, 1), bool), tokens, tokens != PAD, method=_init_all)
 
+  def prepare(self, params):
+    """params with decode_step's weights computed once (layers.prepare), for a decoding loop."""
+    d = self.module.feat_dim + ANGLE_DIM
+    tokens = jnp.array([[self.bos, EOS]], jnp.int32)
+    return prepare(self.module, params, _init_all, jnp.zeros((1, 1, NUM_VIEWS, d)),
+                   jnp.zeros((1, 1, d)), jnp.ones((1, 1), bool), tokens, tokens != PAD)
+
   def init_carry(self, batch: int) -> LSTMState:
     return zero_state(batch, self.module.cfg.hidden)
 
@@ -206,6 +213,7 @@ class Speaker:
       rng = jax.random.key(0)  # unused: greedy, no dropout
     # Drawn once, outside the loop: the same keys at every position.
     drop_keys, sample_key = _decoder_keys(rng, train)
+    params = self.prepare(params)  # the step's weights once, not once per step
 
     def body(carry, xs):  # xs: this step's sampling key and position
       key, t = xs

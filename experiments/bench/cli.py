@@ -113,10 +113,12 @@ def main(argv=None) -> int:
   mach = machine()
   if args.profile:
     preset, scale, batch = args.profile_config.split(":")
+    real = dict(data_dir=os.path.abspath(args.data_dir), feature_dim=args.feature_dims[0]) \
+        if args.data == "r2r" else {}
     p = profile(preset, scale, int(batch), args.out, args.repeats, args.profile_parts,
-                args.cache_dir)
+                args.cache_dir, **real)
     text = profile_text(p, mach)
-    name = f"profile_{preset}_{scale}_{batch}"
+    name = f"profile_{preset}_{scale}_{batch}" + (f"_r2r{args.feature_dims[0]}" if real else "")
     with open(os.path.join(args.out, name + ".txt"), "w") as f:
       f.write(text)
     with open(os.path.join(args.out, name + ".json"), "w") as f:

@@ -251,11 +251,13 @@ def profile_methods(s: dict, repeats: int) -> list[dict]:
   return rows
 
 
-def profile(preset: str, scale: str, batch: int, out: str, repeats: int, parts, cache_dir: str) -> dict:
+def profile(preset: str, scale: str, batch: int, out: str, repeats: int, parts, cache_dir: str,
+            data_dir: str | None = None, feature_dim: int | None = None) -> dict:
   import jax
   from cccjax import train
-  s = build_setup(preset, scale, batch, cache_dir)
-  result = dict(kind="profile", preset=preset, scale=scale, batch=batch, terms=[], methods=[])
+  s = build_setup(preset, scale, batch, cache_dir, data_dir, feature_dim)
+  result = dict(kind="profile", preset=preset, scale=scale, batch=batch, terms=[], methods=[],
+                world="r2r" if data_dir else "synthetic", feature_dim=feature_dim)
   if "trace" in parts:
     result.update(_profile_trace(s, out, repeats))
   if "terms" in parts:
@@ -302,7 +304,10 @@ def _profile_trace(s: dict, out: str, repeats: int) -> dict:
 
 
 def profile_text(p: dict, mach: dict) -> str:
-  lines = [f"Profile of {p['preset']}, {p['scale']} scale, batch {p['batch']} on {machine_line(mach)}"
+  world = (f", the real R2R graphs with random {p['feature_dim']}-d features"
+           if p.get("world") == "r2r" else "")
+  lines = [f"Profile of {p['preset']}, {p['scale']} scale, batch {p['batch']}{world}"
+           f" on {machine_line(mach)}"
            f" (load average {mach.get('loadavg_1m', 0):.1f} at the start)"]
   if "step_ms" in p:
     lines.append(f"full train_step: {p['step_ms']:.1f} ms (median), compile {p['compile_s']:.1f} s,"
