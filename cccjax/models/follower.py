@@ -243,14 +243,17 @@ class Follower:
     return PanoInput(jnp.zeros((batch, NUM_VIEWS, d)), jnp.zeros((batch, num_cand, d)),
                    jnp.ones((batch, num_cand), bool), jnp.zeros((batch, ANGLE_DIM)))
 
-  def init(self, rng: jax.Array):
+  def _dummy_inputs(self) -> tuple:
+    """Inputs of `_init_all` of the right sizes (one instruction of two tokens)."""
     tokens = jnp.zeros((1, 2), jnp.int32)
-    return self.module.init(rng, tokens, tokens == 0, self.dummy_obs(), method=_init_all)
+    return tokens, tokens == 0, self.dummy_obs()
+
+  def init(self, rng: jax.Array):
+    return self.module.init(rng, *self._dummy_inputs(), method=_init_all)
 
   def prepare(self, params):
     """params with the step's weights computed once (layers.prepare), for a loop of steps."""
-    tokens = jnp.zeros((1, 2), jnp.int32)
-    return prepare(self.module, params, _init_all, tokens, tokens == 0, self.dummy_obs())
+    return prepare(self.module, params, _init_all, *self._dummy_inputs())
 
   def encode(self, params, tokens: jax.Array, tok_mask: jax.Array, rng: jax.Array | None = None,
              train: bool = False) -> tuple[jax.Array, jax.Array, FollowerState]:

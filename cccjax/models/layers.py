@@ -205,16 +205,22 @@ def _mix32(h: jax.Array) -> jax.Array:
   return h ^ (h >> 16)
 
 
+def flat_strides(shape: tuple[int, ...]) -> tuple[int, ...]:
+  """Row-major strides of `shape` (the flat index of an entry is its index dotted with them)."""
+  strides, n = [], 1
+  for size in reversed(shape):
+    strides.insert(0, n)
+    n *= size
+  return tuple(strides)
+
+
 def _hash_bits(key: jax.Array, shape: tuple[int, ...], start: tuple | None = None,
                strides: tuple[int, ...] | None = None) -> jax.Array:
   """uint32 bits for every entry of `shape`, a deterministic function of `key` and of the entry's
   index: index = sum over axes of (iota + start) * stride (default: the flat index of `shape`).
   The key gives two 32-bit seeds; two hash rounds, so streams of two keys never align."""
   if strides is None:
-    strides, n = [], 1
-    for size in reversed(shape):
-      strides.insert(0, n)
-      n *= size
+    strides = flat_strides(shape)
   seed = jax.random.bits(key, (2,), jnp.uint32)
   index = jnp.zeros(shape, jnp.uint32)
   for axis, stride in enumerate(strides):
@@ -313,10 +319,7 @@ class Dropout(nn.Module):
     # joined back: the layers that read views slice that concatenation away (Dense,
     # SoftDotAttention), and XLA fuses the table gather, conversion and mask into one pass.
     F = self.feat_dim
-    strides = [1]
-    for size in reversed(x.shape[1:]):
-      strides.insert(0, strides[0] * size)
-    bits = _hash_bits(self.make_rng("dropout"), x.shape[:-1] + (F,), strides=tuple(strides))
+    bits = _hash_bits(self.make_rng("dropout"), x.shape[:-1] + (F,), strides=flat_strides(x.shape))
     visual = jnp.where(bits < _threshold(1.0 - self.rate), x[..., :F] * scale, 0.0)
     return jnp.concatenate([visual, x[..., F:]], -1)
 

@@ -59,18 +59,19 @@ class PathSampler:
   def view_dim(self) -> int:
     return self.module.feat_dim + ANGLE_DIM
 
-  def init(self, rng: jax.Array):
-    d = self.view_dim
-    obs = PanoInput(jnp.zeros((1, NUM_VIEWS, d)), jnp.zeros((1, 2, d)), jnp.ones((1, 2), bool),
-                  jnp.zeros((1, ANGLE_DIM)))
-    return self.module.init(rng, self.start(1), obs, method="step")
-
-  def prepare(self, params):
-    """params with the step's weights computed once (layers.prepare), for a loop of moves."""
+  def _dummy_inputs(self) -> tuple:
+    """Inputs of `step` of the right sizes (one episode, one neighbour and STOP)."""
     d = self.view_dim
     obs = PanoInput(jnp.zeros((1, NUM_VIEWS, d)), jnp.zeros((1, 2, d)), jnp.ones((1, 2), bool),
                     jnp.zeros((1, ANGLE_DIM)))
-    return prepare(self.module, params, "step", self.start(1), obs)
+    return self.start(1), obs
+
+  def init(self, rng: jax.Array):
+    return self.module.init(rng, *self._dummy_inputs(), method="step")
+
+  def prepare(self, params):
+    """params with the step's weights computed once (layers.prepare), for a loop of moves."""
+    return prepare(self.module, params, "step", *self._dummy_inputs())
 
   def start(self, batch: int) -> FollowerState:
     """The state before the first move: zero LSTM state and no previous move."""

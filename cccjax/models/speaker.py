@@ -17,8 +17,8 @@ import jax.numpy as jnp
 from cccjax.constants import ANGLE_DIM, EOS, NUM_VIEWS, PAD, UNK
 from cccjax.models.layers import (Dropout, FeatureDropout, LSTM, LSTMState, ModelConfig, SeqEncoder,
                                   SoftDotAttention, argmax, categorical, check_view_dim, prepare,
-                                  rngs_for, save_random_bits, sequence_dropout, skip_step, step_keys,
-                                  zero_state)
+                                  rngs_for, save_random_bits, sequence_dropout, skip_step,
+                                  step_keys, zero_state)
 
 
 class Decoded(NamedTuple):
@@ -156,18 +156,19 @@ class Speaker:
   def bos(self) -> int:
     return self.module.cfg.bos
 
-  def init(self, rng: jax.Array):
+  def _dummy_inputs(self) -> tuple:
+    """Inputs of `_init_all` of the right sizes (one route of one step, BOS EOS)."""
     d = self.module.feat_dim + ANGLE_DIM
     tokens = jnp.array([[self.bos, EOS]], jnp.int32)
-    return self.module.init(rng, jnp.zeros((1, 1, NUM_VIEWS, d)), jnp.zeros((1, 1, d)),
-                            jnp.ones((1, 1), bool), tokens, tokens != PAD, method=_init_all)
+    return (jnp.zeros((1, 1, NUM_VIEWS, d)), jnp.zeros((1, 1, d)), jnp.ones((1, 1), bool), tokens,
+            tokens != PAD)
+
+  def init(self, rng: jax.Array):
+    return self.module.init(rng, *self._dummy_inputs(), method=_init_all)
 
   def prepare(self, params):
     """params with decode_step's weights computed once (layers.prepare), for a decoding loop."""
-    d = self.module.feat_dim + ANGLE_DIM
-    tokens = jnp.array([[self.bos, EOS]], jnp.int32)
-    return prepare(self.module, params, _init_all, jnp.zeros((1, 1, NUM_VIEWS, d)),
-                   jnp.zeros((1, 1, d)), jnp.ones((1, 1), bool), tokens, tokens != PAD)
+    return prepare(self.module, params, _init_all, *self._dummy_inputs())
 
   def init_carry(self, batch: int) -> LSTMState:
     return zero_state(batch, self.module.cfg.hidden)

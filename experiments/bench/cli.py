@@ -111,6 +111,9 @@ def main(argv=None) -> int:
     return child_main(json.loads(args._child))
   os.makedirs(args.out, exist_ok=True)
   mach = machine()
+  have_data = os.path.isdir(os.path.join(args.data_dir, "connectivity"))
+  if args.data == "r2r" and not have_data:
+    raise SystemExit(f"--data r2r: real R2R data not found at {args.data_dir} (pass --data_dir)")
   if args.profile:
     preset, scale, batch = args.profile_config.split(":")
     real = dict(data_dir=os.path.abspath(args.data_dir), feature_dim=args.feature_dims[0]) \
@@ -126,10 +129,7 @@ def main(argv=None) -> int:
     print(text)
     return 0
 
-  have_data = os.path.isdir(os.path.join(args.data_dir, "connectivity"))
   specs = [dict(what="matmul")]
-  if args.data == "r2r" and not have_data:
-    raise SystemExit(f"--data r2r: real R2R data not found at {args.data_dir} (pass --data_dir)")
   if "train" in args.only:
     extra = [dict()] if args.data == "synthetic" else [
         dict(data_dir=os.path.abspath(args.data_dir), feature_dim=d) for d in args.feature_dims]
