@@ -133,13 +133,17 @@ def observe(world: World, state: SimState, visual=None) -> PanoObs:
   pano = jnp.concatenate([visual, pano_angles(state.view)], axis=-1)
   nview = g.nbr_view[s, n]  # (B, K)
   mask = g.nbr_mask[s, n]
+  # The visual and angle parts are masked and given STOP's zero row apart, and joined last: the
+  # layers reading the visual part then slice away a plain concatenation, and XLA fuses gather,
+  # mask and dropout into one pass (docs/performance.md).
   cand_vis = jnp.take_along_axis(visual, nview[..., None], axis=-2)  # (B, K, F)
   rel_h = g.nbr_heading[s, n] - view_heading(state.view)[..., None]
-  cand = jnp.concatenate([cand_vis, angle_feature(rel_h, g.nbr_elevation[s, n])], axis=-1)
-  cand = jnp.where(mask[..., None], cand, 0.0)
-  stop = jnp.zeros(cand.shape[:-2] + (1, cand.shape[-1]), cand.dtype)
+  cand_ang = angle_feature(rel_h, g.nbr_elevation[s, n])  # (B, K, 4)
+  with_stop = lambda x: jnp.concatenate(
+      [jnp.where(mask[..., None], x, 0.0), jnp.zeros(x.shape[:-2] + (1, x.shape[-1]), x.dtype)], -2)
+  cand = jnp.concatenate([with_stop(cand_vis), with_stop(cand_ang)], axis=-1)
   return PanoObs(
-      pano=pano, cand=jnp.concatenate([cand, stop], axis=-2),
+      pano=pano, cand=cand,
       cand_mask=jnp.concatenate([mask, jnp.ones(mask.shape[:-1] + (1,), bool)], axis=-1),
       cand_view=jnp.concatenate([nview, state.view[..., None]], axis=-1),
       heading_feat=angle_feature(view_heading(state.view), view_elevation(state.view)))

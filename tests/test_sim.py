@@ -65,7 +65,8 @@ def test_candidates_match_plain_python_reading(r2r_dir, r2r_graphs, r2r_world):
   scan, node, view = (jnp.array(c) for c in zip(*cases))
   state = sim.SimState(scan=scan, node=node, view=view, goal=node,
                        stopped=jnp.zeros(len(cases), bool), t=jnp.zeros(len(cases), jnp.int32))
-  obs = jax.device_get(obs_fn(r2r_world, state))
+  visual = jax.random.normal(jax.random.key(0), (len(cases), 36, 5))  # a scene's visual features
+  obs = jax.device_get(obs_fn(r2r_world, state, visual))
   K = r2r_world.graphs.num_slots
   checked = 0
   for b, (s, n, v) in enumerate(cases):
@@ -80,8 +81,9 @@ def test_candidates_match_plain_python_reading(r2r_dir, r2r_graphs, r2r_world):
       assert obs.cand_view[b, slot] == point
       np.testing.assert_allclose(obs.cand[b, slot, -4:],
                                  [math.sin(h), math.cos(h), math.sin(e), math.cos(e)], atol=1e-5)
+      np.testing.assert_array_equal(obs.cand[b, slot, :5], visual[b, point])
       checked += 1
-    assert (obs.cand[b, K] == 0).all()
+    assert (obs.cand[b, k:] == 0).all()  # padded slots and STOP
   assert checked > 150
 
 
