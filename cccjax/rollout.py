@@ -19,7 +19,7 @@ from cccjax import sim
 from cccjax.constants import LOW_STOP, NUM_VIEWS
 from cccjax.data.r2r import Batch
 from cccjax.models.follower import LOW_START, Follower, LowInput
-from cccjax.models.layers import argmax, categorical, save_random_bits, skip_step, step_keys
+from cccjax.models.layers import argmax, categorical, remat_skip_step, step_keys
 from cccjax.models.sampler import PathSampler
 
 MODES = ("teacher", "sample", "greedy")
@@ -207,12 +207,11 @@ def _follow(follower, params, world, batch, tokens, tok_mask, key, mode, horizon
     # early_exit=False: the same program, every step computed (t < horizon is always true, and
     # not a constant XLA could fold), so that the two can be compared bit for bit.
     active = jnp.any(~carry[0].stopped) if early_exit else t < horizon
-    return skip_step(active, body, carry, keys, finished)
+    # Recomputed in the backward pass from the carry (a step's panorama and attention
+    # intermediates are most of the step's memory).
+    return remat_skip_step(active, body, carry, keys, finished)
 
   prev0 = jnp.full((B,), LOW_START, jnp.int32)
-  # A step is recomputed in the backward pass from the carry (a step's panorama and attention
-  # intermediates are most of the step's memory); only its random bits are stored.
-  step = jax.checkpoint(step, policy=save_random_bits, prevent_cse=False)  # in a scan: no CSE risk
   (final, fs, prev), out = scan(step, (st0, fstate, prev0),
                                 (step_keys(key, horizon, 2), jnp.arange(horizon)), python_loop)
   action, logp, ent, value, reward, mask, nodes, views, valid = out
@@ -312,9 +311,8 @@ def sample_paths(sampler: PathSampler, params, world: sim.World, batch: Batch, k
 
     def step(carry, xs):
       active = jnp.any(~carry[0].stopped) if early_exit else xs[1] < T
-      return skip_step(active, body, carry, xs, finished)
+      return remat_skip_step(active, body, carry, xs, finished)  # recomputed backward
 
-    step = jax.checkpoint(step, policy=save_random_bits, prevent_cse=False)
     (_, _, prefix), (logp, mask) = scan(step, (st0, sampler.start(B), prefix0),
                                         (step_keys(key, T, 2), jnp.arange(T)), python_loop)
     length = 1 + mask.sum(0).astype(jnp.int32)

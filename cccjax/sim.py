@@ -133,15 +133,17 @@ def observe(world: World, state: SimState, visual=None) -> PanoObs:
   pano = jnp.concatenate([visual, pano_angles(state.view)], axis=-1)
   nview = g.nbr_view[s, n]  # (B, K)
   mask = g.nbr_mask[s, n]
-  # The visual and angle parts are masked and given STOP's zero row apart, and joined last: the
-  # layers reading the visual part then slice away a plain concatenation, and XLA fuses gather,
-  # mask and dropout into one pass (docs/performance.md).
-  cand_vis = jnp.take_along_axis(visual, nview[..., None], axis=-2)  # (B, K, F)
+  # STOP's zero row is a masked slot of the same gather, and the visual and angle parts are
+  # masked apart and joined last: the layers reading the visual part then slice away a plain
+  # concatenation, and XLA fuses gather, mask and dropout into one pass (docs/performance.md).
+  slot_mask = jnp.concatenate([mask, jnp.zeros_like(mask[..., :1])], -1)[..., None]  # (B, K + 1, 1)
+  slot_view = jnp.concatenate([nview, jnp.zeros_like(nview[..., :1])], -1)
+  cand_vis = jnp.take_along_axis(visual, slot_view[..., None], axis=-2)  # (B, K + 1, F)
+  pad = lambda x: jnp.concatenate([x, jnp.zeros_like(x[..., :1])], -1)
   rel_h = g.nbr_heading[s, n] - view_heading(state.view)[..., None]
-  cand_ang = angle_feature(rel_h, g.nbr_elevation[s, n])  # (B, K, 4)
-  with_stop = lambda x: jnp.concatenate(
-      [jnp.where(mask[..., None], x, 0.0), jnp.zeros(x.shape[:-2] + (1, x.shape[-1]), x.dtype)], -2)
-  cand = jnp.concatenate([with_stop(cand_vis), with_stop(cand_ang)], axis=-1)
+  cand_ang = angle_feature(pad(rel_h), pad(g.nbr_elevation[s, n]))  # (B, K + 1, 4)
+  cand = jnp.concatenate([jnp.where(slot_mask, cand_vis, 0.0), jnp.where(slot_mask, cand_ang, 0.0)],
+                         axis=-1)
   return PanoObs(
       pano=pano, cand=cand,
       cand_mask=jnp.concatenate([mask, jnp.ones(mask.shape[:-1] + (1,), bool)], axis=-1),

@@ -884,3 +884,41 @@ def test_a_sampled_instruction_can_be_as_long_as_the_longest_training_one(placed
   dec = jax.jit(lambda p: spk.sample(p, *spk.encode(p, pano, act, mask, jax.random.key(3), True),
                                      jax.random.key(4), limit, train=True))(params)
   np.testing.assert_array_equal(np.asarray(dec.tok_mask.sum(1)), [limit, limit])
+
+
+def test_remat_skip_step_has_checkpointed_skip_steps_gradients():
+  """layers.remat_skip_step against jax.checkpoint around skip_step, bit for bit, in a scan whose
+  steps read closed-over weights (differentiated), an integer table and an integer carry, and
+  whose last steps are skipped; and against no remat at all."""
+  from cccjax.models.layers import remat_skip_step, skip_step
+  k1, k2, k3 = jax.random.split(jax.random.key(0), 3)
+  w = jax.random.normal(k1, (6, 6)) * 0.5
+  table = jnp.arange(12, dtype=jnp.int32).reshape(3, 4) % 5
+  xs = jax.random.normal(k2, (9, 3, 6))
+
+  def loss(w, h0, step_fn):
+    def body(carry, x):
+      h, n = carry
+      h = jnp.tanh(h @ w + x * table[n % 3, :1].astype(jnp.float32))
+      return (h, n + 1), h.sum(-1)
+
+    def skipped(carry, x):
+      return carry, jnp.zeros((3,), jnp.float32)
+
+    def step(carry, x):
+      return step_fn(carry[1] < 5, body, carry, x, skipped)  # steps 5..8 skipped
+    (h, n), out = jax.lax.scan(step, (h0, jnp.int32(0)), xs)
+    return (h ** 2).sum() + (out ** 3).sum(), n
+
+  h0 = jax.random.normal(k3, (3, 6))
+  checkpointed = lambda *a: jax.checkpoint(skip_step, static_argnums=(1, 4))(*a)
+  grad = lambda fn: jax.jit(jax.value_and_grad(lambda w, h: loss(w, h, fn), (0, 1), has_aux=True),
+                            compiler_options=users_compile())(w, h0)
+  (v_new, n_new), g_new = grad(remat_skip_step)
+  (v_ref, n_ref), g_ref = grad(checkpointed)
+  assert int(n_new) == int(n_ref) == 5
+  bitwise((v_new, g_new), (v_ref, g_ref))
+  (v_plain, _), g_plain = grad(skip_step)
+  np.testing.assert_allclose(v_new, v_plain, rtol=1e-6)
+  for a, b in zip(g_new, g_plain):
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)

@@ -14,6 +14,8 @@ from typing import Callable, NamedTuple
 
 import flax.linen as nn
 import jax
+from jax.custom_derivatives import SymbolicZero
+from jax.extend import core as jax_core
 import jax.numpy as jnp
 
 from cccjax.constants import ANGLE_DIM, ANGLE_FEAT_DIM, ANGLE_REPEATS
@@ -370,13 +372,6 @@ def step_keys(key: jax.Array, steps: int, per_step: int) -> jax.Array:
   return jax.vmap(lambda k: fold(k, per_step))(fold(key, steps))
 
 
-def save_random_bits(prim, *_, **__) -> bool:
-  """Remat policy for loop bodies: keep only random bits (the few seeds of the dropout hashes, the
-  sampling noise). Recomputing the rest in the backward pass beats storing a step's
-  intermediates (GBs at the paper scale) on CPU."""
-  return prim.name == "random_bits"
-
-
 def skip_step(active: jax.Array, body: Callable, carry, x, skipped: Callable):
   """One loop step that does no work where `active` is False: `body(carry, x)` when active,
   else `skipped(carry, x)` (what body returns on a step where every row is finished, cheaply).
@@ -385,6 +380,79 @@ def skip_step(active: jax.Array, body: Callable, carry, x, skipped: Callable):
   vmap that batches `active`: the cond then becomes a select (both sides run) and its
   gradients batched; `train.make_loss` folds its environments into the batch instead."""
   return jax.lax.cond(active, body, skipped, carry, x)
+
+
+def remat_skip_step(active: jax.Array, body: Callable, carry, x, skipped: Callable):
+  """`skip_step` recomputed in the backward pass, as `jax.checkpoint` saving only the step's
+  inputs, but under a VJP of its own: the backward step is one cond that recomputes `body` and
+  differentiates it where `active`. Why not jax.checkpoint around skip_step: the partial
+  evaluation of a cond makes every weight the step reads (and the instruction context) a
+  residual output of the recomputing cond, copied at every step: at 2048-d features 60 MB per
+  rollout step (docs/performance.md). Cotangents of the closed-over values that need none (the
+  feature table, the graphs) are not formed. `skipped` may close over no traced value."""
+  # Every closed-over value becomes an operand (jax.closure_convert keeps integer tracers in
+  # the closure, which a custom_vjp's function may not hold).
+  closed, out_shape = jax.make_jaxpr(body, return_shape=True)(carry, x)
+  out_tree = jax.tree.structure(out_shape)
+
+  def fn(c, xx, *consts):
+    out = jax_core.jaxpr_as_fun(jax_core.ClosedJaxpr(closed.jaxpr, consts))(*jax.tree.leaves((c, xx)))
+    return jax.tree.unflatten(out_tree, out)
+  return _remat_skip(fn, skipped, active, carry, x, tuple(closed.consts))
+
+
+def _is_float(x) -> bool:
+  return jnp.issubdtype(jnp.result_type(x), jnp.inexact)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
+def _remat_skip(fn, skipped, active, carry, x, consts):
+  return jax.lax.cond(active, lambda c, x, k: fn(c, x, *k), lambda c, x, k: skipped(c, x),
+                      carry, x, consts)
+
+
+def _remat_skip_fwd(fn, skipped, active, carry, x, consts):
+  value = lambda t: jax.tree.map(lambda p: p.value, t)
+  # Which inputs need a cotangent is static, so it travels as the residuals' tree structure:
+  # None where one is wanted, () where not.
+  flags = jax.tree.map(lambda p: None if p.perturbed and _is_float(p.value) else (),
+                       (carry, x, consts))
+  res = (active.value, value(carry), value(x), value(consts))
+  return _remat_skip(fn, skipped, *res), (res, flags)
+
+
+def _remat_skip_bwd(fn, skipped, res, ct):
+  (active, carry, x, consts), flags = res
+  leaves, tree = jax.tree.flatten((carry, x, consts))
+  want = [f is None for f in jax.tree.leaves(flags, is_leaf=lambda f: f is None or f == ())]
+  diff_in = [leaf for leaf, w in zip(leaves, want) if w]
+
+  # Only the outputs with a cotangent are differentiated: a symbolic zero is not made real (a
+  # zero times an infinite partial derivative, as at a masked token's entropy, would read NaN),
+  # nor is an integer output's float0.
+  cts = jax.tree.leaves(ct, is_leaf=lambda c: isinstance(c, SymbolicZero))
+  live = [not isinstance(c, SymbolicZero) and jax.typeof(c).dtype != jax.dtypes.float0
+          for c in cts]
+  floats = [c for c, lv in zip(cts, live) if lv]
+
+  def pullback(f):
+    def grads(floats):
+      def g(*diff):
+        it = iter(diff)
+        c, xx, k = jax.tree.unflatten(tree, [next(it) if w else l for l, w in zip(leaves, want)])
+        return [o for o, lv in zip(jax.tree.leaves(f(c, xx, k)), live, strict=True) if lv]
+      _, vjp = jax.vjp(g, *diff_in)
+      return list(vjp(floats))
+    return grads
+
+  grads = jax.lax.cond(active, pullback(lambda c, xx, k: fn(c, xx, *k)),
+                       pullback(lambda c, xx, k: skipped(c, xx)), floats)
+  it = iter(grads)
+  c_ct, x_ct, k_ct = jax.tree.unflatten(tree, [next(it) if w else None for w in want])
+  return None, c_ct, x_ct, k_ct
+
+
+_remat_skip.defvjp(_remat_skip_fwd, _remat_skip_bwd, symbolic_zeros=True)
 
 
 def _lstm_gates(y: jax.Array, c: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -425,11 +493,9 @@ def run_lstms(weights, states, xs: jax.Array, mask: jax.Array, reverse):
 
   # Rematerialised in the backward pass: saving a step's gates costs ~13 (B, H) arrays per step
   # (a GB at the paper scale); recomputing them from the carry is cheaper than that traffic on CPU.
-  @functools.partial(jax.checkpoint, policy=jax.checkpoint_policies.nothing_saveable,
-                     prevent_cse=False)  # in a scan: no CSE to prevent
   def body(carry, inp):
     padding = lambda carry, inp: (carry, jnp.zeros_like(carry[1]))
-    return skip_step(jnp.any(inp[1]), cell, carry, inp, padding)
+    return remat_skip_step(jnp.any(inp[1]), cell, carry, inp, padding)
 
   init = (jnp.stack([s.c for s in states]), jnp.stack([s.h for s in states]))
   (c, h), out = jax.lax.scan(body, init, (xw, m))  # out: (L, D, B, H)

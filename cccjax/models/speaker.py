@@ -17,8 +17,8 @@ import jax.numpy as jnp
 from cccjax.constants import ANGLE_DIM, EOS, NUM_VIEWS, PAD, UNK
 from cccjax.models.layers import (Dropout, FeatureDropout, LSTM, LSTMState, ModelConfig, SeqEncoder,
                                   SoftDotAttention, argmax, categorical, check_view_dim, prepare,
-                                  rngs_for, save_random_bits, sequence_dropout, skip_step,
-                                  step_keys, zero_state)
+                                  remat_skip_step, rngs_for, sequence_dropout, step_keys,
+                                  zero_state)
 
 
 class Decoded(NamedTuple):
@@ -236,11 +236,11 @@ class Speaker:
 
     def step(carry, xs):
       t = xs[1]  # early_exit=False: every step computed (as rollout.follow)
-      active = ~jnp.all(carry[2]) if early_exit else t < max_len
-      return skip_step(active, body, carry, xs, finished)
+      # any(~done), not ~all(done): jax has no derivative rule for all (the custom VJP's
+      # integer outputs reach it with zero tangents)
+      active = jnp.any(~carry[2]) if early_exit else t < max_len
+      return remat_skip_step(active, body, carry, xs, finished)  # recomputed backward
 
-    # Recomputed in the backward pass from the carry, random bits stored (as rollout.follow).
-    step = jax.checkpoint(step, policy=save_random_bits, prevent_cse=False)
     start = (self.init_carry(b), jnp.full((b,), self.bos, jnp.int32), jnp.zeros((b,), bool))
     # Choice (paper silent): a row that never emits EOS within max_len is not cut with a forced EOS.
     with jax.named_scope("speaker_decode"):  # names the ops in profiles
