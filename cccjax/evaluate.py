@@ -140,9 +140,10 @@ def make_creator_eval(creator, use_reference: bool) -> Callable:
   def run(params, world: sim.World, batch: Batch, key):
     route = rollout.route_of_batch(world, batch)
     B = route.mask.shape[0]
-    ref = route.pano[jax.random.permutation(key, B)] if use_reference else None
+    pano = route.pano.dense()
+    ref = pano[jax.random.permutation(key, B)] if use_reference else None
     tokens = batch.tokens
-    _, lam = creator.create(params, route.pano, route.act, route.mask, ref, tokens,
+    _, lam = creator.create(params, pano, route.act, route.mask, ref, tokens,
                             tokens != PAD)
     return lam, route.mask
 

@@ -19,7 +19,7 @@ from cccjax import sim
 from cccjax.constants import LOW_STOP, NUM_VIEWS
 from cccjax.data.r2r import Batch
 from cccjax.models.follower import LOW_START, Follower, LowInput
-from cccjax.models.layers import argmax, categorical, remat_skip_step, step_keys
+from cccjax.models.layers import Panoramas, argmax, categorical, remat_skip_step, step_keys
 from cccjax.models.sampler import PathSampler
 
 MODES = ("teacher", "sample", "greedy")
@@ -62,7 +62,7 @@ def scene_visual(world: sim.World, state: sim.SimState, scene: Scene | None):
 
 class Route(NamedTuple):
   """Panoramic observations along a node path, batch-major (what the speaker reads)."""
-  pano: jax.Array  # (B, T, 36, D)
+  pano: Panoramas  # (B, T, 36, D) by reference (`.dense()` for the array)
   act: jax.Array  # (B, T, D) feature of the move taken at each step; zeros at STOP
   act_view: jax.Array  # (B, T) int32 view the move is seen in
   action: jax.Array  # (B, T) int32 candidate slot taken; K at the STOP step
@@ -74,27 +74,44 @@ class Route(NamedTuple):
 def route_from_nodes(world: sim.World, scan, nodes, length, heading,
                      scene: Scene | None = None) -> Route:
   """Walks `nodes` (B, T) (consecutive entries must be graph neighbours) for `length` (B,) steps,
-  starting with the camera at `heading`, recording the panorama and the move at each step."""
+  starting with the camera at `heading`, recording the panorama and the move at each step: what
+  `sim.observe` shows there (its `pano`, and its candidate of the move for `act`)."""
   g = world.graphs
   scan, nodes, length = (jnp.asarray(x, jnp.int32) for x in (scan, nodes, length))
   K, T = g.num_slots, nodes.shape[1]
   last = jnp.take_along_axis(nodes, (length - 1)[:, None], 1)[:, 0]
   state = sim.reset(world, scan, nodes[:, 0], heading, last)
 
-  def body(st, t):
+  def body(st, t):  # indices only: the features are read by reference (Panoramas)
     cur = nodes[:, t]
     nxt = nodes[:, jnp.minimum(t + 1, T - 1)]
     st = st.replace(node=cur)
-    obs = sim.observe(world, st, scene_visual(world, st, scene))
     hit = (g.nbr[scan, cur] == nxt[:, None]) & g.nbr_mask[scan, cur]
     slot = jnp.where((t < length - 1) & hit.any(-1), jnp.argmax(hit, -1), K).astype(jnp.int32)
-    act = jnp.take_along_axis(obs.cand, slot[:, None, None], 1)[:, 0]
-    act_view = jnp.take_along_axis(obs.cand_view, slot[:, None], 1)[:, 0]
-    return sim.step(world, st, slot), (obs.pano, act, act_view, slot, cur, t < length)
+    move = slot < K
+    k = jnp.minimum(slot, K - 1)[:, None]
+    ang = jnp.take_along_axis(sim.neighbour_angles(world, st), k[..., None], 1)[:, 0]
+    act_view = jnp.where(move, jnp.take_along_axis(g.nbr_view[scan, cur], k, 1)[:, 0], st.view)
+    out = (st.view, move, jnp.where(move[:, None], ang, 0.0), act_view, slot, cur, t < length)
+    return sim.step(world, st, slot), out
 
   _, out = jax.lax.scan(body, state, jnp.arange(T))
-  out = jax.tree.map(lambda x: jnp.moveaxis(x, 0, 1), out)
-  return Route(*out)
+  view, move, act_ang, act_view, slot, cur, mask = (jnp.moveaxis(x, 0, 1) for x in out)
+  pano = route_panoramas(world, scan, cur, view, mask, scene)
+  act_vis = jnp.where(move[..., None], pano.view_visual(act_view), 0.0)
+  return Route(pano, jnp.concatenate([act_vis, act_ang], -1), act_view, slot, cur, mask)
+
+
+def route_panoramas(world: sim.World, scan, nodes, view, mask, scene: Scene | None) -> Panoramas:
+  """The panoramas (B, T, 36, D) at viewpoints `nodes` (B, T) with the camera at `view` (B, T), in
+  `scene` (as `scene_visual`: its features where its path has the viewpoint)."""
+  rows = world.graphs.feat_row[scan[:, None], nodes]
+  over, visual = jnp.full(nodes.shape, -1, jnp.int32), None
+  if scene is not None:
+    match = scene.valid[:, None, :] & (scene.nodes[:, None, :] == nodes[..., None])  # (B, T, P)
+    first = jnp.arange(nodes.shape[0])[:, None] * scene.nodes.shape[1] + jnp.argmax(match, -1)
+    over, visual = jnp.where(match.any(-1), first, -1).astype(jnp.int32), scene.visual
+  return Panoramas(world.features, visual, rows, over, sim.pano_angles(view), mask)
 
 
 def route_of_batch(world: sim.World, batch: Batch, scene: Scene | None = None) -> Route:
@@ -341,7 +358,14 @@ def pad_route(route: Route, length: int) -> Route:
   if extra <= 0:
     return route
   pad = lambda x: jnp.pad(x, [(0, 0), (0, extra)] + [(0, 0)] * (x.ndim - 2))
-  return jax.tree.map(pad, route)
+  return Route(route.pano.pad(length), *(pad(x) for x in route[1:]))
+
+
+def cat_routes(routes: list[Route]) -> Route:
+  """Routes of one length joined along the batch axis (their panoramas by reference)."""
+  cat = lambda *xs: jnp.concatenate(xs, axis=0)
+  return Route(Panoramas.concat([r.pano for r in routes]),
+               *(cat(*xs) for xs in zip(*(r[1:] for r in routes))))
 
 
 def _map_batch(ro: Rollout, time_major, batch_major) -> Rollout:

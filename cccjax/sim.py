@@ -139,9 +139,8 @@ def observe(world: World, state: SimState, visual=None) -> PanoObs:
   slot_mask = jnp.concatenate([mask, jnp.zeros_like(mask[..., :1])], -1)[..., None]  # (B, K + 1, 1)
   slot_view = jnp.concatenate([nview, jnp.zeros_like(nview[..., :1])], -1)
   cand_vis = jnp.take_along_axis(visual, slot_view[..., None], axis=-2)  # (B, K + 1, F)
-  pad = lambda x: jnp.concatenate([x, jnp.zeros_like(x[..., :1])], -1)
-  rel_h = g.nbr_heading[s, n] - view_heading(state.view)[..., None]
-  cand_ang = angle_feature(pad(rel_h), pad(g.nbr_elevation[s, n]))  # (B, K + 1, 4)
+  cand_ang = neighbour_angles(world, state)
+  cand_ang = jnp.concatenate([cand_ang, jnp.zeros_like(cand_ang[..., :1, :])], -2)  # (B, K + 1, 4)
   cand = jnp.concatenate([jnp.where(slot_mask, cand_vis, 0.0), jnp.where(slot_mask, cand_ang, 0.0)],
                          axis=-1)
   return PanoObs(
@@ -149,6 +148,14 @@ def observe(world: World, state: SimState, visual=None) -> PanoObs:
       cand_mask=jnp.concatenate([mask, jnp.ones(mask.shape[:-1] + (1,), bool)], axis=-1),
       cand_view=jnp.concatenate([nview, state.view[..., None]], axis=-1),
       heading_feat=angle_feature(view_heading(state.view), view_elevation(state.view)))
+
+
+def neighbour_angles(world: World, state: SimState):
+  """(B, K, 4) angle features of the neighbour slots, heading relative to the camera's."""
+  g = world.graphs
+  s, n = state.scan, state.node
+  rel_h = g.nbr_heading[s, n] - view_heading(state.view)[..., None]
+  return angle_feature(rel_h, g.nbr_elevation[s, n])
 
 
 def teacher_action(world: World, state: SimState):

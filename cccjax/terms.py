@@ -169,6 +169,11 @@ class Context:
     return rollout.route_of_batch(self.world, self.lab)
 
   @functools.cached_property
+  def route_pano(self) -> jax.Array:
+    """(B, P, 36, D) the ground-truth routes' panoramas as an array (the creator's input)."""
+    return self.route.pano.dense()
+
+  @functools.cached_property
   def creation(self) -> Creation | None:
     """Ē, where the method has a creator (None: factual only, no scene to look up)."""
     if not self.method.counterfactual:
@@ -177,9 +182,9 @@ class Context:
       route = self.route
       B, P, F = route.mask.shape[0], route.mask.shape[1], self.world.feature_dim
       X, Xm = self.instructions
-      ref = (route.pano[jax.random.permutation(self.rng(Key.REF_PERM), B)]
+      ref = (self.route_pano[jax.random.permutation(self.rng(Key.REF_PERM), B)]
              if self.method.use_reference else None)
-      pano, lam = self.agents.creator.create(self.params["creator"], route.pano, route.act,
+      pano, lam = self.agents.creator.create(self.params["creator"], self.route_pano, route.act,
                                              route.mask, ref, X, Xm, self.rng(Key.CREATOR), True)
       scene = _cat([rollout.empty_scene(B, P, F),
                     rollout.Scene(route.nodes, pano[..., :F], route.mask)])
@@ -227,7 +232,7 @@ def env_pass(ctx: Context) -> EnvPass:
   if Bu:
     routes.append(rollout.route_of_batch(world, unl))
   T = max(r.mask.shape[1] for r in routes)
-  r = _cat([rollout.pad_route(r, T) for r in routes])
+  r = rollout.cat_routes([rollout.pad_route(r, T) for r in routes])
   mem_all, mm_all = spk.encode(params["speaker"], r.pano, r.act, r.mask,
                                k(EnvKey.SPEAKER_ENCODE), True)
   # One teacher-forced pass of the speaker scores every instruction it is trained on here: X on
@@ -295,7 +300,7 @@ def creator(ctx: Context) -> Out:
                                                ctx.rng(Key.DISCRIMINATOR), True)
     sg = jax.lax.stop_gradient
     pd = ctx.params["discriminator"]
-    d_real = d(pd, route.pano, route.act)
+    d_real = d(pd, ctx.route_pano, route.act)
     d_cf = d(pd, sg(cf.pano), sg(cf_act))  # d's loss: not the creator's
     d_fool = d(sg(pd), cf.pano, cf_act)  # a logit; not d's loss
     metrics.update(d_real=jax.nn.sigmoid(d_real).mean(), d_cf=jax.nn.sigmoid(d_cf).mean())
@@ -304,7 +309,7 @@ def creator(ctx: Context) -> Out:
     creator_loss += cfg.w_adv * metrics["creator_adv"]
     parts["disc"] = cfg.w_disc * metrics["disc"]
     if cfg.w_disc_mismatch:  # the real route, the next episode's instruction (B > 1: never its own)
-      d_mis = d(pd, route.pano, route.act, jnp.roll(X, 1, axis=0), jnp.roll(Xm, 1, axis=0))
+      d_mis = d(pd, ctx.route_pano, route.act, jnp.roll(X, 1, axis=0), jnp.roll(Xm, 1, axis=0))
       metrics["d_mismatch"] = jax.nn.sigmoid(d_mis).mean()
       metrics["disc_mismatch"] = losses.discriminator_negative(d_mis, cfg.disc_loss)
       parts["disc_mismatch"] = cfg.w_disc * cfg.w_disc_mismatch * metrics["disc_mismatch"]

@@ -544,6 +544,44 @@ def test_speaker_route_padding_and_dropout():
   assert not np.allclose(on(1), on(2))
 
 
+@pytest.mark.parametrize("drop", ["dropout", "env_mask"])
+def test_speaker_reads_panoramas_by_reference_as_the_array(drop):
+  """Panoramas (a feature table, scene rows over some steps, a fully masked last step) read by
+  the speaker's step-by-step attention give the dense array's memory and gradients, for the
+  parameters and for the scene, with the same dropout masks."""
+  F, T = 5, 4
+  s, params = speaker(F)
+  rng = np.random.default_rng(0)
+  table = jnp.asarray(rng.standard_normal((6, NUM_VIEWS, F)).astype(np.float16))
+  scene = rand(3, (B, 2, NUM_VIEWS, F))
+  row = jnp.asarray(rng.integers(0, 6, (B, T)), jnp.int32)
+  over = jnp.array([[0, -1, 1, -1], [-1, 2, -1, -1], [5, 3, -1, -1]], jnp.int32)  # b * 2 + j
+  lengths = np.array([3, 2, 1])
+  mask = jnp.asarray(np.arange(T)[None] < lengths[:, None])
+  angles = rand(4, (B, T, NUM_VIEWS, ANGLE_DIM))
+  act = rand(5, (B, T, F + ANGLE_DIM))
+  emask = (rand(6, (B, F)) > 0).astype(jnp.float32) if drop == "env_mask" else None
+  pano = lambda sc: models.Panoramas(table, sc, row, over, angles, mask)
+
+  def memory(p, sc, by_ref):
+    x = pano(sc) if by_ref else pano(sc).dense()
+    m, _ = s.encode(p, x, act, mask, key(7), drop == "dropout", emask)
+    return m
+
+  def loss(p, sc, by_ref):
+    return jnp.sum(jnp.sin(memory(p, sc, by_ref)) * mask[..., None])
+
+  run = jax.jit(lambda p, sc, by_ref: (memory(p, sc, by_ref),
+                                       jax.grad(loss, (0, 1))(p, sc, by_ref)), static_argnums=2)
+  (m_ref, g_ref), (m_arr, g_arr) = run(params, scene, True), run(params, scene, False)
+  close(m_ref, m_arr)
+  for a, b in zip(jax.tree.leaves(g_ref), jax.tree.leaves(g_arr), strict=True):
+    close(a, b, 1e-4)
+  assert float(jnp.abs(g_ref[1][0, 0]).sum()) > 0  # an override read on the route
+  np.testing.assert_array_equal(g_ref[1][1, 1], 0.0)  # scene row 3: read off the route only
+  np.testing.assert_array_equal(pano(scene).dense()[0, 0, :, :F], scene[0, 0])
+
+
 def test_teacher_force_matches_decode_steps():
   s, params = speaker()
   pano, act, rm = route(5)

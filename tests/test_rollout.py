@@ -81,3 +81,41 @@ def test_routes_batch_mixed_lengths(placed_world):
     assert route.mask[i].sum() == L and route.action[i, L - 1] == K
     assert (route.action[i, :L - 1] < K).all()
     assert float(jnp.abs(route.act[i, L - 1]).sum()) == 0.0  # STOP feature is zero
+
+
+def test_route_shows_what_observe_shows(placed_world):
+  """A route's panoramas (by reference) and moves are sim.observe's panorama and candidate at
+  every step, in a scene that replaces some of its viewpoints (the creator's input) and where
+  it replaces none."""
+  from cccjax import sim
+  ds, world, _ = placed_world
+  b = ds.splits["train"].take(np.arange(5))
+  P, F = b.path.shape[1], world.feature_dim
+  rng = np.random.default_rng(0)
+  # Each episode's scene replaces its path's viewpoints 0 and 2, and a viewpoint off it.
+  nodes = np.asarray(b.path).copy()
+  nodes[:, 1] = (nodes[:, 1] + 1) % world.graphs.nbr.shape[1]
+  valid = np.zeros(nodes.shape, bool)
+  valid[:, [0, 1, 2]] = True
+  scene = rollout.Scene(jnp.asarray(nodes, jnp.int32),
+                        jnp.asarray(rng.standard_normal((5, P, 36, F)).astype(np.float32)),
+                        jnp.asarray(valid))
+
+  def walked(scene, action):  # the route's actions (test_routes_batch_mixed_lengths)
+    st = sim.reset(world, b.scan, b.path[:, 0], b.heading, b.path[:, 0])
+    panos, acts = [], []
+    for t in range(P):
+      st = st.replace(node=jnp.asarray(b.path[:, t], jnp.int32))
+      obs = sim.observe(world, st, rollout.scene_visual(world, st, scene))
+      panos.append(obs.pano)
+      acts.append(jnp.take_along_axis(obs.cand, action[:, t, None, None], 1)[:, 0])
+      st = sim.step(world, st, action[:, t])
+    return jnp.stack(panos, 1), jnp.stack(acts, 1)
+
+  for sc in (scene, None):
+    route = jax.jit(rollout.route_of_batch)(world, b, sc)
+    assert (np.asarray(route.pano.over) >= 0).sum() == (10 if sc else 0)
+    pano, act = jax.jit(walked)(sc, route.action)
+    m = np.asarray(route.mask)[..., None, None]
+    bitwise(np.where(m, route.pano.dense(), 0), np.where(m, pano, 0))
+    bitwise(np.where(m[..., 0], route.act, 0), np.where(m[..., 0], act, 0))

@@ -12,6 +12,7 @@ import dataclasses
 import functools
 from typing import Callable, NamedTuple
 
+from flax import struct
 import flax.linen as nn
 import jax
 from jax.custom_derivatives import SymbolicZero
@@ -313,6 +314,10 @@ class Dropout(nn.Module):
       return x
     if self.rate >= 1.0:
       raise ValueError(f"dropout rate must be below 1, got {self.rate}")
+    if isinstance(x, Panoramas):  # dropped when read, with the dense array's masks
+      if self.feat_dim != x.shape[-1] - ANGLE_DIM:
+        raise ValueError(f"Dropout(feat_dim={self.feat_dim}) of panoramas of {x.shape}")
+      return x.replace(drop_key=self.make_rng("dropout"), rate=self.rate)
     scale = jnp.asarray(1.0 / (1.0 - self.rate), x.dtype)
     if self.feat_dim is None:
       keep = keep_mask(self.make_rng("dropout"), x.shape, 1.0 - self.rate)
@@ -336,6 +341,8 @@ class FeatureDropout(nn.Module):
                env_mask: jax.Array | None = None) -> jax.Array:
     # x: (B, ..., F+128) float32; env_mask: (B, F) float32 or None
     if env_mask is not None:
+      if isinstance(x, Panoramas):
+        return x.replace(env_mask=env_mask)
       return env_drop(x, self.feat_dim, env_mask)
     return Dropout(self.rate, feat_dim=self.feat_dim)(x, deterministic)
 
@@ -599,6 +606,197 @@ def masked_max(x: jax.Array, mask: jax.Array) -> jax.Array:
 
 
 # --------------------------------------------------------------------------------------------------
+# Route panoramas by reference
+#
+# The speaker reads a (B, T, 36, F + 4) panorama at every step of every route. Built as one array,
+# a CCC step's 320 routes of 20 steps at 2048-d features are 1.8 GB in float32, and XLA kept six
+# such buffers (stacked by the route's scan, padded, joined, dropped out, and their gradients):
+# most of that step's memory. `Panoramas` holds what they are made of, and `attend_panoramas`
+# reads them one step at a time, forward and backward (docs/performance.md).
+
+
+@struct.dataclass
+class Panoramas:
+  """(B, T, 36, F + 4) view features by reference. Step t of row b shows the stored views
+  table[row[b, t]], or the scene's row over[b, t] where it is >= 0 (a counterfactual viewpoint;
+  scene.reshape(-1, 36, F)[over]), then the 4 angle values angles[b, t]. Visual dims are dropped
+  out when read, with the masks `Dropout` (drop_key, rate) or `env_drop` (env_mask) would draw
+  on the dense array. `mask` (B, T): the steps on the route (attention reads no other)."""
+  table: jax.Array  # (R, 36, F) float16 or float32
+  scene: jax.Array | None  # (Bs, P, 36, F) float32; None: no overrides
+  row: jax.Array  # (B, T) int32
+  over: jax.Array  # (B, T) int32, -1 where the table's views are shown
+  angles: jax.Array  # (B, T, 36, 4) float32
+  mask: jax.Array  # (B, T) bool
+  drop_key: jax.Array | None = None
+  env_mask: jax.Array | None = None  # (B, F) float32
+  rate: float = struct.field(pytree_node=False, default=0.0)
+
+  @property
+  def shape(self) -> tuple[int, int, int, int]:
+    return self.angles.shape[:3] + (self.table.shape[-1] + ANGLE_DIM,)
+
+  def _flat_scene(self) -> jax.Array:
+    s = self.scene.shape  # no -1: F may be 0
+    return self.scene.reshape((s[0] * s[1],) + s[2:])
+
+  def _scene_rows(self, over: jax.Array) -> jax.Array | None:
+    if self.scene is None:
+      return None
+    return self._flat_scene()[jnp.maximum(over, 0)]
+
+  def visual(self, row: jax.Array, over: jax.Array, scene_rows: jax.Array | None,
+             start: jax.Array | int = 0) -> jax.Array:
+    """(B, n, 36, F) float32 visual dims of steps start.. given their (B, n) row and over (and
+    the scene's rows at over, `_scene_rows`), dropped out."""
+    vis = self.table[row].astype(jnp.float32)
+    if scene_rows is not None:
+      vis = jnp.where((over >= 0)[..., None, None], scene_rows, vis)
+    if self.env_mask is not None:
+      vis = vis * self.env_mask[:, None, None, :]
+    if self.drop_key is not None:
+      bits = _hash_bits(self.drop_key, vis.shape, start=(0, start, 0, 0),
+                        strides=flat_strides(self.shape))
+      scale = jnp.asarray(1.0 / (1.0 - self.rate), vis.dtype)
+      vis = jnp.where(bits < _threshold(1.0 - self.rate), vis * scale, 0.0)
+    return vis
+
+  def dense(self) -> jax.Array:
+    """The (B, T, 36, F + 4) float32 array."""
+    vis = self.visual(self.row, self.over, self._scene_rows(self.over))
+    return jnp.concatenate([vis, self.angles], -1)
+
+  def view_visual(self, view: jax.Array) -> jax.Array:
+    """(B, T, F) float32 visual dims of view `view` (B, T) at each step (no dropout)."""
+    vis = self.table[self.row, view].astype(jnp.float32)
+    if self.scene is None:
+      return vis
+    flat = self._flat_scene()
+    return jnp.where((self.over >= 0)[..., None], flat[jnp.maximum(self.over, 0), view], vis)
+
+  def pad(self, length: int) -> "Panoramas":
+    """Padded to `length` steps (off the route)."""
+    extra = length - self.mask.shape[1]
+    if extra <= 0:
+      return self
+    pad = lambda x, v=0: jnp.pad(x, [(0, 0), (0, extra)] + [(0, 0)] * (x.ndim - 2),
+                                 constant_values=v)
+    return self.replace(row=pad(self.row), over=pad(self.over, -1), angles=pad(self.angles),
+                        mask=pad(self.mask))
+
+  @staticmethod
+  def concat(items: list["Panoramas"]) -> "Panoramas":
+    """Joined along the batch axis. They must read one table; one scene array (the same traced
+    value) is kept once, different ones are joined with their rows renumbered."""
+    if any(p.table is not items[0].table for p in items):
+      raise ValueError("Panoramas.concat: the panoramas read different feature tables")
+    if any(p.drop_key is not None or p.env_mask is not None for p in items):
+      raise ValueError("Panoramas.concat: join panoramas before dropout")
+    scenes = []
+    for p in items:
+      if p.scene is not None and not any(p.scene is s for s in scenes):
+        scenes.append(p.scene)
+    scene, offsets = None, [0] * len(scenes)
+    if len(scenes) == 1:
+      scene = scenes[0]
+    elif scenes:
+      flat = [s.reshape((1, s.shape[0] * s.shape[1]) + s.shape[2:]) for s in scenes]
+      offsets = [int(sum(f.shape[1] for f in flat[:i])) for i in range(len(flat))]
+      scene = jnp.concatenate(flat, axis=1)
+    over = []
+    for p in items:
+      if p.scene is None:
+        over.append(p.over)
+      else:
+        off = offsets[next(i for i, s in enumerate(scenes) if s is p.scene)]
+        over.append(jnp.where(p.over >= 0, p.over + off, -1))
+    cat = lambda xs: jnp.concatenate(xs, axis=0)
+    return Panoramas(items[0].table, scene, cat([p.row for p in items]), cat(over),
+                     cat([p.angles for p in items]), cat([p.mask for p in items]))
+
+
+def _read_views(vis: jax.Array, angles: jax.Array, target: jax.Array) -> jax.Array:
+  # One step of SoftDotAttention over views (its non-shared, unmasked path, the same products):
+  # vis (B, 36, F), angles (B, 36, 4), target (B, F + 4) -> context (B, F + 4).
+  F = vis.shape[-1]
+  scores = (jnp.einsum("...nc,...c->...n", vis, target[..., :F])
+            + jnp.einsum("...nc,...c->...n", angles, target[..., F:]))
+  w = jax.nn.softmax(scores, axis=-1)
+  return jnp.concatenate([jnp.einsum("...n,...nc->...c", w, vis),
+                          jnp.einsum("...n,...nc->...c", w, angles)], -1)
+
+
+def attend_panoramas(pano: Panoramas, target: jax.Array) -> jax.Array:
+  """(B, T, F + 4) the context of a soft-dot attention of target (B, T, F + 4) over each step's
+  36 views, sum_v softmax_v(pano[b, t, v] . target[b, t]) pano[b, t, v], zeros off the route.
+  A loop over steps that builds each step's views when it reads them, and again when it
+  differentiates them (the scene's gradient is added into one buffer in place): no (B, T, 36, F)
+  array is formed. Gradients reach target and pano.scene (not the table, nor env_mask)."""
+  return _attend(pano, target)
+
+
+def _attend_xs(pano: Panoramas, target: jax.Array):
+  steps = jnp.arange(pano.mask.shape[1])
+  tm = lambda x: jnp.moveaxis(x, 1, 0)
+  return (steps, tm(pano.row), tm(pano.over), tm(pano.angles), tm(target), pano.mask.any(0))
+
+
+def _step_views(pano: Panoramas, t, row, over, scene_rows):
+  rows = None if scene_rows is None else scene_rows[:, None]
+  return pano.visual(row[:, None], over[:, None], rows, t)[:, 0]
+
+
+@jax.custom_vjp
+def _attend(pano: Panoramas, target: jax.Array) -> jax.Array:
+  def step(_, xs):
+    t, row, over, ang, tgt, active = xs
+    read = lambda: _read_views(_step_views(pano, t, row, over, pano._scene_rows(over)), ang, tgt)
+    return None, jax.lax.cond(active, read, lambda: jnp.zeros_like(tgt))
+  _, ctx = jax.lax.scan(step, None, _attend_xs(pano, target))
+  return jnp.moveaxis(ctx, 0, 1)
+
+
+def _attend_fwd(pano, target):
+  return _attend(pano, target), (pano, target)
+
+
+def _attend_bwd(res, ct):
+  pano, target = res
+  want_scene = pano.scene is not None
+  S = 0 if pano.scene is None else pano.scene.shape[0] * pano.scene.shape[1]
+
+  def step(acc, xs):
+    (t, row, over, ang, tgt, active), dctx = xs
+
+    def grads():
+      views = lambda rows: _step_views(pano, t, row, over, rows)
+      rows = pano._scene_rows(over)
+      vis, vjp_views = jax.vjp(views, rows) if want_scene else (views(None), None)
+      _, vjp_read = jax.vjp(lambda v, g: _read_views(v, ang, g), vis, tgt)
+      dvis, dtgt = vjp_read(dctx)
+      return (vjp_views(dvis)[0] if want_scene else None), dtgt
+
+    def none():
+      rows = (jnp.zeros((row.shape[0],) + pano.scene.shape[2:], jnp.float32) if want_scene
+              else None)
+      return rows, jnp.zeros_like(tgt)
+
+    drows, dtgt = jax.lax.cond(active, grads, none)
+    if want_scene:  # outside the cond: the carried buffer is updated in place
+      acc = acc.at[jnp.where(active & (over >= 0), over, S)].add(drows, mode="drop")
+    return acc, dtgt
+
+  acc = jnp.zeros((S,) + pano.scene.shape[2:], jnp.float32) if want_scene else None
+  acc, dtgt = jax.lax.scan(step, acc, (_attend_xs(pano, target), jnp.moveaxis(ct, 1, 0)))
+  dscene = None if acc is None else acc.reshape(pano.scene.shape)
+  zero = jax.tree.map(lambda _: None, pano)
+  return zero.replace(scene=dscene), jnp.moveaxis(dtgt, 0, 1)
+
+
+_attend.defvjp(_attend_fwd, _attend_bwd)
+
+
+# --------------------------------------------------------------------------------------------------
 # Attention
 
 
@@ -637,6 +835,20 @@ class SoftDotAttention(nn.Module):
     # Or query (..., L, Q) with ctx (..., N, C) of the same rank: all L queries read one ctx
     # (a batched matmul, where a ctx broadcast over L was an (..., L, N, C) array and its
     # gradient a sum over L).
+    if isinstance(ctx, Panoramas):  # (B, T, 36, D) read step by step (attend_panoramas)
+      if self.key_dim is not None or mask is not None or query.ndim != 3:
+        raise ValueError("SoftDotAttention over Panoramas: (B, T, Q) queries, no key_dim or mask")
+      target = Dense(ctx.shape[-1], angles_out=self.angles, use_bias=False, name="w_in")(query)
+      context, weights, scores = attend_panoramas(ctx, target), None, None
+    else:
+      context, weights, scores = self._attend(query, ctx, mask)
+    h_tilde = None
+    if self.tilde:
+      h_tilde = jnp.tanh(Dense(query.shape[-1], self.angles, use_bias=False, name="w_out")(
+          jnp.concatenate([context, query], -1)))
+    return Attended(context, weights, scores, h_tilde)
+
+  def _attend(self, query: jax.Array, ctx: jax.Array, mask: jax.Array | None):
     shared = ctx.ndim == query.ndim
     if self.key_dim is None:
       keys, key_angles = ctx, self.angles
@@ -659,11 +871,7 @@ class SoftDotAttention(nn.Module):
     else:
       context = jnp.concatenate([jnp.einsum(read, weights, ctx[..., :F]),
                                  jnp.einsum(read, weights, ctx[..., F:])], -1)
-    h_tilde = None
-    if self.tilde:
-      h_tilde = jnp.tanh(Dense(query.shape[-1], self.angles, use_bias=False, name="w_out")(
-          jnp.concatenate([context, query], -1)))
-    return Attended(context, weights, scores, h_tilde)
+    return context, weights, scores
 
 
 class Critic(nn.Module):
