@@ -544,12 +544,13 @@ def test_speaker_route_padding_and_dropout():
   assert not np.allclose(on(1), on(2))
 
 
-@pytest.mark.parametrize("drop", ["dropout", "env_mask"])
-def test_speaker_reads_panoramas_by_reference_as_the_array(drop):
+@pytest.mark.parametrize("drop,chunk", [("dropout", 1), ("dropout", 2), ("env_mask", 4)])
+def test_speaker_reads_panoramas_by_reference_as_the_array(drop, chunk, monkeypatch):
   """Panoramas (a feature table, scene rows over some steps, a fully masked last step) read by
-  the speaker's step-by-step attention give the dense array's memory and gradients, for the
-  parameters and for the scene, with the same dropout masks."""
+  the speaker's attention, `chunk` steps at a time, give the dense array's memory and
+  gradients, for the parameters and for the scene, with the same dropout masks."""
   F, T = 5, 4
+  monkeypatch.setattr(models.layers, "PANORAMA_CHUNK_BYTES", chunk * B * NUM_VIEWS * F * 4)
   s, params = speaker(F)
   rng = np.random.default_rng(0)
   table = jnp.asarray(rng.standard_normal((6, NUM_VIEWS, F)).astype(np.float16))
@@ -562,6 +563,7 @@ def test_speaker_reads_panoramas_by_reference_as_the_array(drop):
   act = rand(5, (B, T, F + ANGLE_DIM))
   emask = (rand(6, (B, F)) > 0).astype(jnp.float32) if drop == "env_mask" else None
   pano = lambda sc: models.Panoramas(table, sc, row, over, angles, mask)
+  assert models.layers._chunk(pano(scene)) == chunk
 
   def memory(p, sc, by_ref):
     x = pano(sc) if by_ref else pano(sc).dense()

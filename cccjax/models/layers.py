@@ -716,8 +716,8 @@ class Panoramas:
 
 
 def _read_views(vis: jax.Array, angles: jax.Array, target: jax.Array) -> jax.Array:
-  # One step of SoftDotAttention over views (its non-shared, unmasked path, the same products):
-  # vis (B, 36, F), angles (B, 36, 4), target (B, F + 4) -> context (B, F + 4).
+  # SoftDotAttention over each step's views (its non-shared, unmasked path, the same products):
+  # vis (B, c, 36, F), angles (B, c, 36, 4), target (B, c, F + 4) -> context (B, c, F + 4).
   F = vis.shape[-1]
   scores = (jnp.einsum("...nc,...c->...n", vis, target[..., :F])
             + jnp.einsum("...nc,...c->...n", angles, target[..., F:]))
@@ -729,31 +729,50 @@ def _read_views(vis: jax.Array, angles: jax.Array, target: jax.Array) -> jax.Arr
 def attend_panoramas(pano: Panoramas, target: jax.Array) -> jax.Array:
   """(B, T, F + 4) the context of a soft-dot attention of target (B, T, F + 4) over each step's
   36 views, sum_v softmax_v(pano[b, t, v] . target[b, t]) pano[b, t, v], zeros off the route.
-  A loop over steps that builds each step's views when it reads them, and again when it
+  A loop over chunks of steps that builds a chunk's views when it reads them, and again when it
   differentiates them (the scene's gradient is added into one buffer in place): no (B, T, 36, F)
-  array is formed. Gradients reach target and pano.scene (not the table, nor env_mask)."""
+  array is formed unless it fits one chunk. Gradients reach target and pano.scene (not the
+  table, nor env_mask)."""
   return _attend(pano, target)
 
 
+# A chunk's views at most this large (float32): at the paper's batch and 2048-d features the
+# 64 ground-truth routes of a step without counterfactuals are one chunk (a loop of one trip,
+# as the dense array was), a CCC step's 320 routes two steps at a time (docs/performance.md).
+PANORAMA_CHUNK_BYTES = 256 * 2 ** 20
+
+
+def _chunk(pano: Panoramas) -> int:
+  """The steps per chunk: the largest divisor of T whose chunk fits PANORAMA_CHUNK_BYTES."""
+  B, T, V, D = pano.shape
+  step = B * V * max(D - ANGLE_DIM, 1) * 4
+  fits = lambda c: c == 1 or c * step <= PANORAMA_CHUNK_BYTES
+  return max(c for c in range(1, T + 1) if T % c == 0 and fits(c))
+
+
 def _attend_xs(pano: Panoramas, target: jax.Array):
-  steps = jnp.arange(pano.mask.shape[1])
-  tm = lambda x: jnp.moveaxis(x, 1, 0)
-  return (steps, tm(pano.row), tm(pano.over), tm(pano.angles), tm(target), pano.mask.any(0))
+  # Per chunk: its first step, (B, c) rows and overs, (B, c, 36, 4) angles, (B, c, D) targets,
+  # whether any route is on one of its steps.
+  T, c = pano.mask.shape[1], _chunk(pano)
+  chunks = lambda x: jnp.moveaxis(x.reshape((x.shape[0], T // c, c) + x.shape[2:]), 1, 0)
+  return (jnp.arange(0, T, c), chunks(pano.row), chunks(pano.over), chunks(pano.angles),
+          chunks(target), chunks(pano.mask).any((1, 2)))
 
 
-def _step_views(pano: Panoramas, t, row, over, scene_rows):
-  rows = None if scene_rows is None else scene_rows[:, None]
-  return pano.visual(row[:, None], over[:, None], rows, t)[:, 0]
+def _unchunk(x: jax.Array) -> jax.Array:
+  # (T / c, B, c, ...) -> (B, T, ...)
+  x = jnp.moveaxis(x, 0, 1)
+  return x.reshape((x.shape[0], x.shape[1] * x.shape[2]) + x.shape[3:])
 
 
 @jax.custom_vjp
 def _attend(pano: Panoramas, target: jax.Array) -> jax.Array:
   def step(_, xs):
     t, row, over, ang, tgt, active = xs
-    read = lambda: _read_views(_step_views(pano, t, row, over, pano._scene_rows(over)), ang, tgt)
+    read = lambda: _read_views(pano.visual(row, over, pano._scene_rows(over), t), ang, tgt)
     return None, jax.lax.cond(active, read, lambda: jnp.zeros_like(tgt))
   _, ctx = jax.lax.scan(step, None, _attend_xs(pano, target))
-  return jnp.moveaxis(ctx, 0, 1)
+  return _unchunk(ctx)
 
 
 def _attend_fwd(pano, target):
@@ -764,21 +783,23 @@ def _attend_bwd(res, ct):
   pano, target = res
   want_scene = pano.scene is not None
   S = 0 if pano.scene is None else pano.scene.shape[0] * pano.scene.shape[1]
+  xs = _attend_xs(pano, target)
+  T, c = pano.mask.shape[1], _chunk(pano)
+  dctx = jnp.moveaxis(ct.reshape((ct.shape[0], T // c, c) + ct.shape[2:]), 1, 0)
 
   def step(acc, xs):
-    (t, row, over, ang, tgt, active), dctx = xs
+    (t, row, over, ang, tgt, active), dc = xs
 
     def grads():
-      views = lambda rows: _step_views(pano, t, row, over, rows)
+      views = lambda rows: pano.visual(row, over, rows, t)
       rows = pano._scene_rows(over)
       vis, vjp_views = jax.vjp(views, rows) if want_scene else (views(None), None)
       _, vjp_read = jax.vjp(lambda v, g: _read_views(v, ang, g), vis, tgt)
-      dvis, dtgt = vjp_read(dctx)
+      dvis, dtgt = vjp_read(dc)
       return (vjp_views(dvis)[0] if want_scene else None), dtgt
 
     def none():
-      rows = (jnp.zeros((row.shape[0],) + pano.scene.shape[2:], jnp.float32) if want_scene
-              else None)
+      rows = (jnp.zeros(row.shape + pano.scene.shape[2:], jnp.float32) if want_scene else None)
       return rows, jnp.zeros_like(tgt)
 
     drows, dtgt = jax.lax.cond(active, grads, none)
@@ -787,10 +808,10 @@ def _attend_bwd(res, ct):
     return acc, dtgt
 
   acc = jnp.zeros((S,) + pano.scene.shape[2:], jnp.float32) if want_scene else None
-  acc, dtgt = jax.lax.scan(step, acc, (_attend_xs(pano, target), jnp.moveaxis(ct, 1, 0)))
+  acc, dtgt = jax.lax.scan(step, acc, (xs, dctx))
   dscene = None if acc is None else acc.reshape(pano.scene.shape)
   zero = jax.tree.map(lambda _: None, pano)
-  return zero.replace(scene=dscene), jnp.moveaxis(dtgt, 0, 1)
+  return zero.replace(scene=dscene), _unchunk(dtgt)
 
 
 _attend.defvjp(_attend_fwd, _attend_bwd)
