@@ -157,24 +157,34 @@ def _entropy(logp, mask):
 
 def follow(follower: Follower, params, world: sim.World, batch: Batch, tokens, tok_mask, key,
            mode: str, horizon: int, scene: Scene | None = None, env_mask=None,
-           train: bool = True, python_loop: bool = False, early_exit: bool = True) -> Rollout:
+           train: bool = True, python_loop: bool = False, early_exit: bool = True,
+           encoded=None) -> Rollout:
   """Runs the follower on instructions `tokens` from each episode's start for `horizon` steps;
   with `early_exit` the steps after every episode has stopped do no work (the same outputs as
-  with `early_exit=False`, which computes every step, bit for bit)."""
+  with `early_exit=False`, which computes every step, bit for bit). `encoded`: the instructions'
+  encoding (`encode_instructions`, rows of one made for several rollouts) in place of `tokens`'."""
   if mode not in MODES:
     raise ValueError(f"unknown rollout mode {mode!r}; expected one of {MODES}")
   with jax.named_scope(f"follow_{mode}"):  # names the ops in profiles
     return _follow(follower, params, world, batch, tokens, tok_mask, key, mode, horizon, scene,
-                   env_mask, train, python_loop, early_exit)
+                   env_mask, train, python_loop, early_exit, encoded)
+
+
+def encode_instructions(follower: Follower, params, tokens, tok_mask, key, train: bool = True):
+  """The encoding of `tokens` that `follow` makes with `key`: (ctx, ctx_mask, start state)."""
+  with jax.named_scope("follow_teacher"):  # profiles bill it where it was: the teacher forcing
+    return follower.encode(params, tokens, tok_mask, jax.random.split(key)[0], train)
 
 
 def _follow(follower, params, world, batch, tokens, tok_mask, key, mode, horizon, scene,
-            env_mask, train, python_loop, early_exit) -> Rollout:
+            env_mask, train, python_loop, early_exit, encoded) -> Rollout:
   low = follower.low_level
   K = world.graphs.num_slots
   stop = LOW_STOP if low else K
   enc_key, key = jax.random.split(key)
-  ctx, ctx_mask, fstate = follower.encode(params, tokens, tok_mask, enc_key, train)
+  if encoded is None:
+    encoded = follower.encode(params, tokens, tok_mask, enc_key, train)
+  ctx, ctx_mask, fstate = encoded
   params = follower.prepare(params)  # the step's weights once, not once per step
   st0 = sim.reset(world, batch.scan, batch.start, batch.heading, batch.goal)
   B = st0.node.shape[0]

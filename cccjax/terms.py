@@ -53,6 +53,7 @@ class EnvKey(enum.IntEnum):
   SPEAKER_ENCODE = 1
   SPEAKER_DECODE = 2  # the samples' draws and the teacher-forced pass's dropout (the same masks)
   SAMPLE = 3  # the follower's sampled rollout (RL, Δ^X)
+  SPEAKER_ENCODE_SAMPLED = 4  # the speaker's encoding of the sampled routes (Δ^X)
 
 
 class Scores(NamedTuple):
@@ -203,11 +204,13 @@ def env_pass(ctx: Context) -> EnvPass:
 
   Folded rather than vmapped over E: the rollouts' early exit (a cond in each loop step) stays a
   cond, where under vmap its batched operands made every branch's gradients batched. Calls that
-  share a model are batched together too: one speaker encode of the ground-truth, the follower's
-  and the unlabeled routes; one decode of the speaker's samples on the ground-truth and the
-  unlabeled routes; one teacher-forced speaker pass; one follower teacher forcing on X, X̂ and
-  the unlabeled samples. Each loop then runs once per step, not once per term (a loop's steps
-  cost per-op dispatch whatever its batch).
+  share a model are batched together too: one speaker encode of the ground-truth and the
+  unlabeled routes (the follower's sampled routes, which depend on X̂ through the follower's
+  encoding, in a second); one decode of the speaker's samples on the ground-truth and the
+  unlabeled routes; one teacher-forced speaker pass; one encoding of X, X̂ and the unlabeled
+  samples for the follower, which its teacher forcing on all of them and its sampled rollout on
+  X share. Each loop then runs once per step, not once per term (a loop's steps cost per-op
+  dispatch whatever its batch).
   """
   cfg, method, terms = ctx.cfg, ctx.method, ctx.terms
   fol, spk = ctx.agents.follower, ctx.agents.speaker
@@ -220,57 +223,65 @@ def env_pass(ctx: Context) -> EnvPass:
   N = X.shape[0]  # E * B
   Bu = 0 if unl is None else unl.tokens.shape[0]
   k = lambda stream: jax.random.fold_in(ctx.rng(Key.ENV_TERMS), stream)
-  routes = [rollout.route_of_batch(world, lab, scene)]
-  ro_s = None
-  if cfg.rl or cycle_x:
-    ro_s = rollout.follow(fol, params["follower"], world, lab, X, Xm, k(EnvKey.SAMPLE), "sample",
-                          cfg.horizon, scene)
-    if cycle_x:
-      routes.append(rollout.rollout_route(world, lab, ro_s, cfg.route_len, scene))
+
+  def encode_routes(routes, stream):
+    T = max(r.mask.shape[1] for r in routes)
+    r = rollout.cat_routes([rollout.pad_route(r, T) for r in routes])
+    return spk.encode(params["speaker"], r.pano, r.act, r.mask, k(stream), True)
+
   frozen = speaker_frozen(cfg, method)
-  n = len(routes) if not frozen or cycle_x else 0  # routes the speaker scores X on (frozen: none)
-  if Bu:
-    routes.append(rollout.route_of_batch(world, unl))
-  T = max(r.mask.shape[1] for r in routes)
-  r = rollout.cat_routes([rollout.pad_route(r, T) for r in routes])
-  mem_all, mm_all = spk.encode(params["speaker"], r.pano, r.act, r.mask,
-                               k(EnvKey.SPEAKER_ENCODE), True)
-  # One teacher-forced pass of the speaker scores every instruction it is trained on here: X on
-  # each route (NLL; Δ^X's scorer) and its own samples (Δ^A's X̂ on the ground-truth routes,
-  # Δ^{A'}'s on the unlabeled ones), decoded (no gradient) in one batch with the dropout of
-  # their rows in that pass (Speaker.decode).
-  tf = [(mem_all[:n * N], mm_all[:n * N], _cat([X] * n), _cat([Xm] * n))] if n else []
-  sampled = ([slice(0, N)] if cycle_a else []) + (
-      [slice(len(mem_all) - Bu, len(mem_all))] if Bu else [])
-  lp = lm = dec = dec_logp = None
+  n = 1 + cycle_x if not frozen or cycle_x else 0  # routes the speaker scores X on (frozen: none)
+  # The ground-truth routes, then the unlabeled ones.
+  mem_all, mm_all = encode_routes([rollout.route_of_batch(world, lab, scene)] + (
+      [rollout.route_of_batch(world, unl)] if Bu else []), EnvKey.SPEAKER_ENCODE)
+  # The speaker's samples X̂ (no gradient) on the ground-truth routes (Δ^A) and the unlabeled
+  # ones (Δ^{A'}), decoded with the dropout of their rows in the teacher-forced pass below.
+  sampled = ([slice(0, N)] if cycle_a else []) + ([slice(N, N + Bu)] if Bu else [])
+  dec = None
   if sampled:
     mem = _cat([mem_all[r] for r in sampled])
     mem_mask = _cat([mm_all[r] for r in sampled])
     limit = max(decode_limit(X), decode_limit(unl.tokens) if Bu else 0)
     dec = _sample(spk, params["speaker"], mem, mem_mask, k(EnvKey.SPEAKER_DECODE), limit, n * N)
+  # The follower's instructions: X on the batch, then the samples on their own episodes.
+  texts = [(X, Xm)] + ([(dec.tokens, dec.tok_mask)] if sampled else [])
+  L = max(x.shape[1] for x, _ in texts)
+  toks = _cat([_pad_tokens(x, L) for x, _ in texts])
+  tmask = _cat([_pad_tokens(m, L) for _, m in texts])
+  encoded = rollout.encode_instructions(fol, params["follower"], toks, tmask, k(EnvKey.TEACHER))
+  ro_s, mem_x = None, [(mem_all[:N], mm_all[:N])]
+  if cfg.rl or cycle_x:
+    ro_s = rollout.follow(fol, params["follower"], world, lab, None, None, k(EnvKey.SAMPLE),
+                          "sample", cfg.horizon, scene,
+                          encoded=jax.tree.map(lambda x: x[:N], encoded))
+    if cycle_x:
+      mem_x.append(encode_routes([rollout.rollout_route(world, lab, ro_s, cfg.route_len, scene)],
+                                 EnvKey.SPEAKER_ENCODE_SAMPLED))
+  # One teacher-forced pass of the speaker scores every instruction it is trained on here: X on
+  # each route (NLL; Δ^X's scorer) and its own samples.
+  tf = [(m, mm, X, Xm) for m, mm in mem_x[:n]]
+  if sampled:
     tf.append((mem, mem_mask, dec.tokens, dec.tok_mask))
+  lp = lm = dec_logp = None
   if tf:
     L = max(t[2].shape[1] for t in tf)
+    T = max(t[0].shape[1] for t in tf)
     policy = jnp.arange(sum(t[2].shape[0] for t in tf)) >= n * N  # the samples' rows
-    lp, lm = spk.teacher_force(params["speaker"], _cat([t[0] for t in tf]),
-                               _cat([t[1] for t in tf]), _cat([_pad_tokens(t[2], L) for t in tf]),
+    lp, lm = spk.teacher_force(params["speaker"], _cat([_pad_steps(t[0], T) for t in tf]),
+                               _cat([_pad_steps(t[1], T) for t in tf]),
+                               _cat([_pad_tokens(t[2], L) for t in tf]),
                                _cat([_pad_tokens(t[3], L) for t in tf]),
                                k(EnvKey.SPEAKER_DECODE), True, decoding_policy=policy)
     if sampled:
       dec_logp = jnp.where(dec.mask, lp[n * N:, :dec.mask.shape[1]], 0.0)
-  # The follower's teacher forcing: X on the batch, then the samples on their own episodes.
-  texts = [(X, Xm)] + ([(dec.tokens, dec.tok_mask)] if sampled else [])
   n_lab = 2 if cycle_a else 1  # copies of the labeled batch: X, then X̂
   eps = [lab] * n_lab + ([unl] if Bu else [])
   scenes = None if scene is None else [scene] * n_lab + (
       [rollout.empty_scene(Bu, scene.nodes.shape[1], scene.visual.shape[-1])] if Bu else [])
-  L = max(x.shape[1] for x, _ in texts)
-  toks = _cat([_pad_tokens(x, L) for x, _ in texts])
-  tmask = _cat([_pad_tokens(m, L) for _, m in texts])
   th = ctx.teacher_horizon or max(b.path.shape[1] for b in eps)
   ro_t = rollout.follow(fol, params["follower"], world, _cat_episodes(eps), toks, tmask,
                         k(EnvKey.TEACHER), "teacher", th,
-                        None if scenes is None else _cat(scenes))
+                        None if scenes is None else _cat(scenes), encoded=encoded)
   return EnvPass(
       E=E, follower_x=rollout.batch_slice(ro_t, 0, N), sampled=ro_s,
       speaker_x=None if frozen else (lp[:N], lm[:N]),
@@ -296,20 +307,22 @@ def creator(ctx: Context) -> Out:
     creator_loss += cfg.w_l2 * metrics["creator_l2"]
   if method.creator_adv:
     cf_act = ctx.agents.creator.rebuild_action(cf.pano, route.act, route.act_view)
-    d = lambda p, v, a, x=X, xm=Xm: dis.logits(p, v, a, route.mask, x, xm,
-                                               ctx.rng(Key.DISCRIMINATOR), True)
     sg = jax.lax.stop_gradient
-    pd = ctx.params["discriminator"]
+    pd, rng = ctx.params["discriminator"], ctx.rng(Key.DISCRIMINATOR)
+    # The instruction is encoded once for every route scored against it (its bi-LSTM was most of
+    # d's ops, docs/performance.md); the same dropout as one `logits` call per route.
+    text = dis.instruction(pd, X, Xm, rng, True)
+    d = lambda p, v, a, t=text: dis.route_logits(p, v, a, route.mask, t, rng, True)
     d_real = d(pd, ctx.route_pano, route.act)
     d_cf = d(pd, sg(cf.pano), sg(cf_act))  # d's loss: not the creator's
-    d_fool = d(sg(pd), cf.pano, cf_act)  # a logit; not d's loss
+    d_fool = d(sg(pd), cf.pano, cf_act, sg(text))  # a logit; not d's loss
     metrics.update(d_real=jax.nn.sigmoid(d_real).mean(), d_cf=jax.nn.sigmoid(d_cf).mean())
     metrics["disc"] = losses.discriminator_loss(d_cf, d_real, cfg.disc_loss)
     metrics["creator_adv"] = losses.creator_adv(d_fool, cfg.adv_form).mean()
     creator_loss += cfg.w_adv * metrics["creator_adv"]
     parts["disc"] = cfg.w_disc * metrics["disc"]
     if cfg.w_disc_mismatch:  # the real route, the next episode's instruction (B > 1: never its own)
-      d_mis = d(pd, ctx.route_pano, route.act, jnp.roll(X, 1, axis=0), jnp.roll(Xm, 1, axis=0))
+      d_mis = d(pd, ctx.route_pano, route.act, jax.tree.map(lambda t: jnp.roll(t, 1, 0), text))
       metrics["d_mismatch"] = jax.nn.sigmoid(d_mis).mean()
       metrics["disc_mismatch"] = losses.discriminator_negative(d_mis, cfg.disc_loss)
       parts["disc_mismatch"] = cfg.w_disc * cfg.w_disc_mismatch * metrics["disc_mismatch"]
@@ -524,6 +537,11 @@ def _cat_episodes(batches):
   L = max(b.tokens.shape[1] for b in batches)
   edge = lambda x: jnp.pad(x, [(0, 0), (0, P - x.shape[1])], mode="edge")
   return _cat([b._replace(path=edge(b.path), tokens=_pad_tokens(b.tokens, L)) for b in batches])
+
+
+def _pad_steps(x, length: int):
+  """Pads axis 1 (a memory's route steps, or its mask's) to `length` with zeros (masked)."""
+  return jnp.pad(x, [(0, 0), (0, length - x.shape[1])] + [(0, 0)] * (x.ndim - 2))
 
 
 def _pad_tokens(x, length: int):

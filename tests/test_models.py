@@ -874,6 +874,35 @@ def test_discriminator_reads_only_action_geometry(feat_dim):
   assert np.abs(g_pano).max() > 0
 
 
+
+def test_discriminator_scores_routes_against_one_encoding_as_logits_does():
+  # terms.creator encodes the instruction once for the real and counterfactual routes: the same
+  # logits as one `logits` call per route, dropout included, and the same gradients.
+  d = make_discriminator(CFG, 5)
+  params = params_of(d)
+  (pano, act, rm), (pano2, act2, _) = route(5), route(5, seed=20)
+  toks, tm = tokens_padded(8)
+  rng = jax.random.key(3)
+
+  def apart(p):
+    return (d.logits(p, pano, act, rm, toks, tm, rng, True),
+            d.logits(p, pano2, act2, rm, toks, tm, rng, True))
+
+  def shared(p):
+    text = d.instruction(p, toks, tm, rng, True)
+    return (d.route_logits(p, pano, act, rm, text, rng, True),
+            d.route_logits(p, pano2, act2, rm, text, rng, True))
+
+  loss = lambda f: lambda p: (lambda a, b: (a.sum() + 2.0 * b.sum(), (a, b)))(*f(p))
+  (g_apart, v_apart), (g_shared, v_shared) = jax.jit(lambda p: (
+      jax.grad(loss(apart), has_aux=True)(p), jax.grad(loss(shared), has_aux=True)(p)))(params)
+  for a, b in zip(v_apart, v_shared):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+  assert not np.allclose(np.asarray(v_apart[0]), np.asarray(d.logits(params, pano, act, rm, toks,
+                                                                     tm, rng, False)))  # dropout on
+  jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6),
+               g_apart, g_shared)
+
 # --- the speaker of the tiny world: decoding limits and early exit ---------------------------
 
 @pytest.mark.slow  # the speaker of the tiny world compiles under grad

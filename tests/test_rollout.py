@@ -48,6 +48,29 @@ def test_rollout_early_exit_changes_nothing(placed_world, follower):
   bitwise(g_skip, g_full)
 
 
+
+def test_rollouts_share_one_encoding_of_their_instructions(placed_world):
+  """`encoded` (terms.env_pass: the sampled rollout reads the rows of X in the teacher forcing's
+  encoding of X, X̂ and the unlabeled samples) gives the rollout of `tokens` with that key, and
+  rows of a larger batch's encoding give the rollout of those rows' instructions."""
+  fol, params, world, b = follower_on_4_episodes(placed_world, "sf")
+  X, key = b.tokens, jax.random.key(3)
+  more = jnp.concatenate([X, X[::-1]])  # the same width, twice the rows
+
+  def run():
+    plain = rollout.follow(fol, params, world, b, X, X != PAD, key, "sample", 6)
+    own = rollout.follow(fol, params, world, b, None, None, key, "sample", 6,
+                         encoded=rollout.encode_instructions(fol, params, X, X != PAD, key))
+    enc = rollout.encode_instructions(fol, params, more, more != PAD, key)
+    rows = rollout.follow(fol, params, world, b, None, None, key, "sample", 6,
+                          encoded=jax.tree.map(lambda x: x[:4], enc))
+    return plain, own, rows
+
+  plain, own, rows = jax.jit(run)()
+  bitwise(plain, own)
+  for x, y in zip(jax.tree.leaves(plain), jax.tree.leaves(rows)):
+    np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=1e-5)
+
 def test_teacher_rollout_follows_the_path(placed_world):
   ds, world, _ = placed_world
   cfg = config.make_config("sf_base", "smoke")

@@ -14,6 +14,7 @@ V^r_t is the panorama of another episode at the same step t, chosen by the calle
 from __future__ import annotations
 
 import dataclasses
+from typing import NamedTuple
 
 import flax.linen as nn
 import jax
@@ -198,17 +199,33 @@ class DiscriminatorModule(nn.Module):
     self.head_hidden = nn.Dense(c.hidden)
     self.head_out = nn.Dense(1)
 
-  def logits(self, pano: jax.Array, act: jax.Array, route_mask: jax.Array, tokens: jax.Array,
-             tok_mask: jax.Array, train: bool = False) -> jax.Array:
+  def instruction(self, tokens: jax.Array, tok_mask: jax.Array,
+                  train: bool = False) -> "DiscriminatorText":
+    """The instruction's encoding, which every route scored against it shares."""
+    ctx, state = self.text(tokens, tok_mask, not train)
+    return DiscriminatorText(ctx, tok_mask, state)
+
+  def route_logits(self, pano: jax.Array, act: jax.Array, route_mask: jax.Array,
+                   text: "DiscriminatorText", train: bool = False) -> jax.Array:
     # pano: (B, T, 36, D); act: (B, T, D); route_mask: (B, T) bool -> (B,) float32 logits
     det = not train
     check_view_dim(pano, self.feat_dim, "pano")
-    ctx, state = self.text(tokens, tok_mask, det)
     # Geometric action embedding only (paper §4): the visual dims of act are never read.
     a = self.drop(jnp.tanh(self.act_embed(act[..., self.feat_dim:])), deterministic=det)
-    state, _ = self.route(state, (pano, a, route_mask), ctx, tok_mask)
+    state, _ = self.route(text.state, (pano, a, route_mask), text.ctx, text.tok_mask)
     x = self.drop(nn.relu(self.head_hidden(state.h)), deterministic=det)
     return self.head_out(x)[..., 0]
+
+  def logits(self, pano: jax.Array, act: jax.Array, route_mask: jax.Array, tokens: jax.Array,
+             tok_mask: jax.Array, train: bool = False) -> jax.Array:
+    return self.route_logits(pano, act, route_mask, self.instruction(tokens, tok_mask, train),
+                             train)
+
+
+class DiscriminatorText(NamedTuple):
+  ctx: jax.Array  # (B, L, H) the instruction's bi-LSTM outputs (dropped out)
+  tok_mask: jax.Array  # (B, L) bool
+  state: LSTMState  # the route LSTM's start
 
 
 def _dummy_route(feat_dim: int, vocab_size: int):
@@ -254,6 +271,20 @@ class Discriminator:
              train: bool = False) -> jax.Array:
     return self.module.apply(params, pano, act, route_mask, tokens, tok_mask, train,
                              method="logits", rngs=rngs_for(rng, train))
+
+  def instruction(self, params, tokens: jax.Array, tok_mask: jax.Array,
+                  rng: jax.Array | None = None, train: bool = False) -> DiscriminatorText:
+    """`logits` in two parts, so that routes scored against one instruction encode it once:
+    logits(p, pano, act, m, X, Xm, rng) == route_logits(p, pano, act, m, instruction(p, X, Xm,
+    rng), rng), dropout included."""
+    return self.module.apply(params, tokens, tok_mask, train, method="instruction",
+                             rngs=rngs_for(rng, train))
+
+  def route_logits(self, params, pano: jax.Array, act: jax.Array, route_mask: jax.Array,
+                   text: DiscriminatorText, rng: jax.Array | None = None,
+                   train: bool = False) -> jax.Array:
+    return self.module.apply(params, pano, act, route_mask, text, train, method="route_logits",
+                             rngs=rngs_for(rng, train))
 
   def __call__(self, params, pano, act, route_mask, tokens, tok_mask, rng=None,
                train: bool = False) -> jax.Array:
