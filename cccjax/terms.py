@@ -248,6 +248,7 @@ def env_pass(ctx: Context) -> EnvPass:
   L = max(x.shape[1] for x, _ in texts)
   toks = _cat([_pad_tokens(x, L) for x, _ in texts])
   tmask = _cat([_pad_tokens(m, L) for _, m in texts])
+  # Choice (paper silent): the sampled rollout on X reads X's rows of this one encoding (README).
   encoded = rollout.encode_instructions(fol, params["follower"], toks, tmask, k(EnvKey.TEACHER))
   ro_s, mem_x = None, [(mem_all[:N], mm_all[:N])]
   if cfg.rl or cycle_x:
