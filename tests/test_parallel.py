@@ -186,7 +186,10 @@ def test_sharded_step_equals_one_device_step(sharded_and_reference, preset):
   for k in (k for k in a if k.startswith("opt_state")):
     # nu holds squared gradients: twice the gradient's relative rounding (1.4e-4 was seen).
     rtol = 3e-4 if ".nu[" in k else 1e-4
-    np.testing.assert_allclose(b[k], a[k], rtol=rtol, atol=1e-7, err_msg=k)
+    # Small elements are sums of many cancelling terms: their error is the tensor's rounding,
+    # relative to its largest element (one of 512 at 2.3e-3 of itself, 5.6e-5 of the largest).
+    atol = max(1e-7, rtol * float(np.abs(a[k]).max(initial=0.0)))
+    np.testing.assert_allclose(b[k], a[k], rtol=rtol, atol=atol, err_msg=k)
   assert int(a["devices"]) == 1 and int(b["devices"]) == DEVICES
 
 
