@@ -172,8 +172,7 @@ def follow(follower: Follower, params, world: sim.World, batch: Batch, tokens, t
 
 def encode_instructions(follower: Follower, params, tokens, tok_mask, key, train: bool = True):
   """The encoding of `tokens` that `follow` makes with `key`: (ctx, ctx_mask, start state)."""
-  with jax.named_scope("follow_teacher"):  # profiles bill it where it was: the teacher forcing
-    return follower.encode(params, tokens, tok_mask, jax.random.split(key)[0], train)
+  return follower.encode(params, tokens, tok_mask, jax.random.split(key)[0], train)
 
 
 def _follow(follower, params, world, batch, tokens, tok_mask, key, mode, horizon, scene,
@@ -181,9 +180,9 @@ def _follow(follower, params, world, batch, tokens, tok_mask, key, mode, horizon
   low = follower.low_level
   K = world.graphs.num_slots
   stop = LOW_STOP if low else K
-  enc_key, key = jax.random.split(key)
   if encoded is None:
-    encoded = follower.encode(params, tokens, tok_mask, enc_key, train)
+    encoded = encode_instructions(follower, params, tokens, tok_mask, key, train)
+  key = jax.random.split(key)[1]  # [0]: the encoding's
   ctx, ctx_mask, fstate = encoded
   params = follower.prepare(params)  # the step's weights once, not once per step
   st0 = sim.reset(world, batch.scan, batch.start, batch.heading, batch.goal)

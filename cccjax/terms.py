@@ -246,10 +246,11 @@ def env_pass(ctx: Context) -> EnvPass:
   # The follower's instructions: X on the batch, then the samples on their own episodes.
   texts = [(X, Xm)] + ([(dec.tokens, dec.tok_mask)] if sampled else [])
   L = max(x.shape[1] for x, _ in texts)
-  toks = _cat([_pad_tokens(x, L) for x, _ in texts])
-  tmask = _cat([_pad_tokens(m, L) for _, m in texts])
+  toks = _cat([_pad_steps(x, L) for x, _ in texts])
+  tmask = _cat([_pad_steps(m, L) for _, m in texts])
   # Choice (paper silent): the sampled rollout on X reads X's rows of this one encoding (README).
-  encoded = rollout.encode_instructions(fol, params["follower"], toks, tmask, k(EnvKey.TEACHER))
+  with jax.named_scope("follow_teacher"):  # profiles bill it where it was: the teacher forcing
+    encoded = rollout.encode_instructions(fol, params["follower"], toks, tmask, k(EnvKey.TEACHER))
   ro_s, mem_x = None, [(mem_all[:N], mm_all[:N])]
   if cfg.rl or cycle_x:
     ro_s = rollout.follow(fol, params["follower"], world, lab, None, None, k(EnvKey.SAMPLE),
@@ -270,8 +271,8 @@ def env_pass(ctx: Context) -> EnvPass:
     policy = jnp.arange(sum(t[2].shape[0] for t in tf)) >= n * N  # the samples' rows
     lp, lm = spk.teacher_force(params["speaker"], _cat([_pad_steps(t[0], T) for t in tf]),
                                _cat([_pad_steps(t[1], T) for t in tf]),
-                               _cat([_pad_tokens(t[2], L) for t in tf]),
-                               _cat([_pad_tokens(t[3], L) for t in tf]),
+                               _cat([_pad_steps(t[2], L) for t in tf]),
+                               _cat([_pad_steps(t[3], L) for t in tf]),
                                k(EnvKey.SPEAKER_DECODE), True, decoding_policy=policy)
     if sampled:
       dec_logp = jnp.where(dec.mask, lp[n * N:, :dec.mask.shape[1]], 0.0)
@@ -280,7 +281,7 @@ def env_pass(ctx: Context) -> EnvPass:
   scenes = None if scene is None else [scene] * n_lab + (
       [rollout.empty_scene(Bu, scene.nodes.shape[1], scene.visual.shape[-1])] if Bu else [])
   th = ctx.teacher_horizon or max(b.path.shape[1] for b in eps)
-  ro_t = rollout.follow(fol, params["follower"], world, _cat_episodes(eps), toks, tmask,
+  ro_t = rollout.follow(fol, params["follower"], world, _cat_episodes(eps), None, None,
                         k(EnvKey.TEACHER), "teacher", th,
                         None if scenes is None else _cat(scenes), encoded=encoded)
   return EnvPass(
@@ -537,16 +538,12 @@ def _cat_episodes(batches):
   P = max(b.path.shape[1] for b in batches)
   L = max(b.tokens.shape[1] for b in batches)
   edge = lambda x: jnp.pad(x, [(0, 0), (0, P - x.shape[1])], mode="edge")
-  return _cat([b._replace(path=edge(b.path), tokens=_pad_tokens(b.tokens, L)) for b in batches])
+  return _cat([b._replace(path=edge(b.path), tokens=_pad_steps(b.tokens, L)) for b in batches])
 
 
 def _pad_steps(x, length: int):
-  """Pads axis 1 (a memory's route steps, or its mask's) to `length` with zeros (masked)."""
+  """Pads axis 1 (tokens, or a memory's route steps) to `length` with zeros (PAD, masked)."""
   return jnp.pad(x, [(0, 0), (0, length - x.shape[1])] + [(0, 0)] * (x.ndim - 2))
-
-
-def _pad_tokens(x, length: int):
-  return jnp.pad(x, [(0, 0), (0, length - x.shape[1])])
 
 
 def _env_mask(key, batch: int, feat_dim: int, p: float):

@@ -300,6 +300,16 @@ def sequence_dropout(x: jax.Array, key: jax.Array, rate: float, position: jax.Ar
   return jnp.where(keep, x * jnp.asarray(1.0 / (1.0 - rate), x.dtype), 0.0)
 
 
+def drop_visual(vis: jax.Array, key: jax.Array, rate: float, shape: tuple[int, ...],
+                start: tuple | None = None) -> jax.Array:
+  """Inverted dropout of the visual dims `vis` of a view-feature array of `shape` (visual dims
+  first, then the angle values), with that array's masks: each entry hashes its index in `shape`
+  (from `start`), so a block read apart gets the whole array's masks."""
+  bits = _hash_bits(key, vis.shape, start=start, strides=flat_strides(shape))
+  scale = jnp.asarray(1.0 / (1.0 - rate), vis.dtype)
+  return jnp.where(bits < _threshold(1.0 - rate), vis * scale, 0.0)
+
+
 class Dropout(nn.Module):
   """Inverted dropout with `keep_mask`'s hash bits; otherwise as flax's `nn.Dropout` (the
   'dropout' rng collection, `deterministic` turns it off). `feat_dim` set: only the first
@@ -318,16 +328,14 @@ class Dropout(nn.Module):
       if self.feat_dim != x.shape[-1] - ANGLE_DIM:
         raise ValueError(f"Dropout(feat_dim={self.feat_dim}) of panoramas of {x.shape}")
       return x.replace(drop_key=self.make_rng("dropout"), rate=self.rate)
-    scale = jnp.asarray(1.0 / (1.0 - self.rate), x.dtype)
     if self.feat_dim is None:
       keep = keep_mask(self.make_rng("dropout"), x.shape, 1.0 - self.rate)
-      return jnp.where(keep, x * scale, 0.0)
+      return jnp.where(keep, x * jnp.asarray(1.0 / (1.0 - self.rate), x.dtype), 0.0)
     # The visual dims' entries of x's mask (the same bits), dropped before the angle dims are
     # joined back: the layers that read views slice that concatenation away (Dense,
     # SoftDotAttention), and XLA fuses the table gather, conversion and mask into one pass.
     F = self.feat_dim
-    bits = _hash_bits(self.make_rng("dropout"), x.shape[:-1] + (F,), strides=flat_strides(x.shape))
-    visual = jnp.where(bits < _threshold(1.0 - self.rate), x[..., :F] * scale, 0.0)
+    visual = drop_visual(x[..., :F], self.make_rng("dropout"), self.rate, x.shape)
     return jnp.concatenate([visual, x[..., F:]], -1)
 
 
@@ -655,10 +663,7 @@ class Panoramas:
     if self.env_mask is not None:
       vis = vis * self.env_mask[:, None, None, :]
     if self.drop_key is not None:
-      bits = _hash_bits(self.drop_key, vis.shape, start=(0, start, 0, 0),
-                        strides=flat_strides(self.shape))
-      scale = jnp.asarray(1.0 / (1.0 - self.rate), vis.dtype)
-      vis = jnp.where(bits < _threshold(1.0 - self.rate), vis * scale, 0.0)
+      vis = drop_visual(vis, self.drop_key, self.rate, self.shape, start=(0, start, 0, 0))
     return vis
 
   def dense(self) -> jax.Array:
