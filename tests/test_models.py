@@ -5,6 +5,7 @@ import functools
 
 import flax.linen as nn
 import jax
+from jax.extend import core as jax_core
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -955,35 +956,45 @@ def test_a_sampled_instruction_can_be_as_long_as_the_longest_training_one(placed
   np.testing.assert_array_equal(np.asarray(dec.tok_mask.sum(1)), [limit, limit])
 
 
-def test_remat_skip_step_has_checkpointed_skip_steps_gradients():
-  """layers.remat_skip_step against jax.checkpoint around skip_step, bit for bit, in a scan whose
-  steps read closed-over weights (differentiated), an integer table and an integer carry, and
-  whose last steps are skipped; and against no remat at all."""
+_POLICIES = {"nothing": jax.checkpoint_policies.nothing_saveable,
+             "dots": jax.checkpoint_policies.dots_saveable,
+             "everything": jax.checkpoint_policies.everything_saveable}
+
+
+def _skip_loop_loss(step_fn, w, h0, xs, table):
+  """A scan whose steps read closed-over weights (differentiated), an integer table and an
+  integer carry, and whose steps 5..8 are skipped; one output of the step is left unused."""
+  def body(carry, x):
+    h, n = carry
+    h = jnp.tanh(h @ w + x * table[n % 3, :1].astype(jnp.float32))
+    return (h, n + 1), (h.sum(-1), jnp.log(h ** 2))  # the second: no cotangent (log 0 = -inf)
+
+  def skipped(carry, x):
+    return carry, (jnp.zeros((3,), jnp.float32), jnp.zeros((3, 6), jnp.float32))
+
+  def step(carry, x):
+    return step_fn(carry[1] < 5, body, carry, x, skipped)
+  (h, n), (out, _) = jax.lax.scan(step, (h0, jnp.int32(0)), xs)
+  return (h ** 2).sum() + (out ** 3).sum(), n
+
+
+@pytest.mark.parametrize("policy", list(_POLICIES))
+def test_remat_skip_step_has_checkpointed_skip_steps_gradients(policy):
+  """layers.remat_skip_step, under each save policy, against jax.checkpoint with that policy
+  around skip_step, bit for bit, and against no remat at all."""
   from cccjax.models.layers import remat_skip_step, skip_step
   k1, k2, k3 = jax.random.split(jax.random.key(0), 3)
   w = jax.random.normal(k1, (6, 6)) * 0.5
   table = jnp.arange(12, dtype=jnp.int32).reshape(3, 4) % 5
   xs = jax.random.normal(k2, (9, 3, 6))
-
-  def loss(w, h0, step_fn):
-    def body(carry, x):
-      h, n = carry
-      h = jnp.tanh(h @ w + x * table[n % 3, :1].astype(jnp.float32))
-      return (h, n + 1), h.sum(-1)
-
-    def skipped(carry, x):
-      return carry, jnp.zeros((3,), jnp.float32)
-
-    def step(carry, x):
-      return step_fn(carry[1] < 5, body, carry, x, skipped)  # steps 5..8 skipped
-    (h, n), out = jax.lax.scan(step, (h0, jnp.int32(0)), xs)
-    return (h ** 2).sum() + (out ** 3).sum(), n
-
   h0 = jax.random.normal(k3, (3, 6))
-  checkpointed = lambda *a: jax.checkpoint(skip_step, static_argnums=(1, 4))(*a)
-  grad = lambda fn: jax.jit(jax.value_and_grad(lambda w, h: loss(w, h, fn), (0, 1), has_aux=True),
-                            compiler_options=users_compile())(w, h0)
-  (v_new, n_new), g_new = grad(remat_skip_step)
+  save = _POLICIES[policy]
+  ours = functools.partial(remat_skip_step, save=save)
+  checkpointed = lambda *a: jax.checkpoint(skip_step, static_argnums=(1, 4), policy=save)(*a)
+  grad = lambda fn: jax.jit(
+      jax.value_and_grad(lambda w, h: _skip_loop_loss(fn, w, h, xs, table), (0, 1), has_aux=True),
+      compiler_options=users_compile())(w, h0)
+  (v_new, n_new), g_new = grad(ours)
   (v_ref, n_ref), g_ref = grad(checkpointed)
   assert int(n_new) == int(n_ref) == 5
   bitwise((v_new, g_new), (v_ref, g_ref))
@@ -991,3 +1002,33 @@ def test_remat_skip_step_has_checkpointed_skip_steps_gradients():
   np.testing.assert_allclose(v_new, v_plain, rtol=1e-6)
   for a, b in zip(g_new, g_plain):
     np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_remat_skip_step_keeps_what_its_policy_saves():
+  """What the policy saves is a per-step output of the forward loop, not recomputed backward:
+  with dots_saveable the backward loop runs no matmul of the forward (its own two only), with
+  nothing_saveable it recomputes it; the weights are passed on, not stacked per step."""
+  from cccjax.models.layers import remat_skip_step
+  w = jnp.ones((6, 6)) * 0.1
+  xs, h0, table = jnp.ones((9, 3, 6)), jnp.ones((3, 6)), jnp.zeros((3, 4), jnp.int32)
+
+  def loops(policy):
+    jaxpr = jax.make_jaxpr(jax.grad(lambda w: _skip_loop_loss(
+        functools.partial(remat_skip_step, save=_POLICIES[policy]), w, h0, xs, table)[0]))(w)
+    fwd, bwd = [e for e in jaxpr.jaxpr.eqns if e.primitive.name == "scan"]
+    dots = lambda e: sum(q.primitive.name == "dot_general" for q in _eqns(e.params["jaxpr"].jaxpr))
+    stacked = [v.aval.shape for v in fwd.outvars[2:]]  # past the carry (h, n)
+    return dots(bwd), stacked
+
+  dots_bwd, stacked = loops("dots")
+  assert dots_bwd == 2  # dh and dw
+  assert (9, 3, 6) in stacked and (9, 6, 6) not in stacked  # h @ w saved, w not stacked
+  dots_bwd, stacked = loops("nothing")
+  assert dots_bwd == 3 and (9, 6, 6) not in stacked
+
+
+def _eqns(jaxpr):
+  for e in jaxpr.eqns:
+    yield e
+    for sub in jax_core.jaxprs_in_params(e.params):
+      yield from _eqns(sub)

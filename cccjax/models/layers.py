@@ -397,14 +397,19 @@ def skip_step(active: jax.Array, body: Callable, carry, x, skipped: Callable):
   return jax.lax.cond(active, body, skipped, carry, x)
 
 
-def remat_skip_step(active: jax.Array, body: Callable, carry, x, skipped: Callable):
-  """`skip_step` recomputed in the backward pass, as `jax.checkpoint` saving only the step's
-  inputs, but under a VJP of its own: the backward step is one cond that recomputes `body` and
-  differentiates it where `active`. Why not jax.checkpoint around skip_step: the partial
-  evaluation of a cond makes every weight the step reads (and the instruction context) a
-  residual output of the recomputing cond, copied at every step: at 2048-d features 60 MB per
-  rollout step (docs/performance.md). Cotangents of the closed-over values that need none (the
-  feature table, the graphs) are not formed. `skipped` may close over no traced value."""
+def remat_skip_step(active: jax.Array, body: Callable, carry, x, skipped: Callable,
+                    save: Callable = jax.checkpoint_policies.dots_saveable):
+  """`skip_step` under a VJP of its own that keeps only what `save` (a `jax.checkpoint` policy)
+  saves of the step: forward, one cond that computes the step and those values (zeros where
+  skipped); backward, one cond that recomputes the rest and transposes the step where
+  `active`. The default keeps the matmuls' outputs and recomputes the elementwise work, gathers
+  and panoramas (docs/performance.md). Why not
+  jax.checkpoint around skip_step: the partial evaluation of a cond makes every weight the step
+  reads (and the instruction context) a residual output of the recomputing cond, copied at every
+  step: at 2048-d features 60 MB per rollout step. Here a saved value that is an input of the
+  step is passed on as it is (a scan hoists the loop-invariant ones), and cotangents of the
+  closed-over values that need none (the feature table, the graphs) are not formed. `skipped`
+  may close over no traced value."""
   # Every closed-over value becomes an operand (jax.closure_convert keeps integer tracers in
   # the closure, which a custom_vjp's function may not hold).
   closed, out_shape = jax.make_jaxpr(body, return_shape=True)(carry, x)
@@ -413,57 +418,91 @@ def remat_skip_step(active: jax.Array, body: Callable, carry, x, skipped: Callab
   def fn(c, xx, *consts):
     out = jax_core.jaxpr_as_fun(jax_core.ClosedJaxpr(closed.jaxpr, consts))(*jax.tree.leaves((c, xx)))
     return jax.tree.unflatten(out_tree, out)
-  return _remat_skip(fn, skipped, active, carry, x, tuple(closed.consts))
+  return _remat_skip(fn, skipped, save, active, carry, x, tuple(closed.consts))
 
 
 def _is_float(x) -> bool:
   return jnp.issubdtype(jnp.result_type(x), jnp.inexact)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
-def _remat_skip(fn, skipped, active, carry, x, consts):
+def _is_flag(f) -> bool:
+  return f is None or f == ()
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1, 2))
+def _remat_skip(fn, skipped, save, active, carry, x, consts):
   return jax.lax.cond(active, lambda c, x, k: fn(c, x, *k), lambda c, x, k: skipped(c, x),
                       carry, x, consts)
 
 
-def _remat_skip_fwd(fn, skipped, active, carry, x, consts):
-  value = lambda t: jax.tree.map(lambda p: p.value, t)
+def _remat_skip_fwd(fn, skipped, save, active, carry, x, consts):
   # Which inputs need a cotangent is static, so it travels as the residuals' tree structure:
   # None where one is wanted, () where not.
   flags = jax.tree.map(lambda p: None if p.perturbed and _is_float(p.value) else (),
                        (carry, x, consts))
-  res = (active.value, value(carry), value(x), value(consts))
-  return _remat_skip(fn, skipped, *res), (res, flags)
+  value = lambda t: jax.tree.map(lambda p: p.value, t)
+  leaves, tree = jax.tree.flatten(value((carry, x, consts)))
+  want = [f is None for f in jax.tree.leaves(flags, is_leaf=_is_flag)]
+
+  def linearized(*leaves):
+    def step(*diff):
+      it = iter(diff)
+      c, xx, k = jax.tree.unflatten(tree, [next(it) if w else l for l, w in zip(leaves, want)])
+      return fn(c, xx, *k)
+    return jax.linearize(jax.checkpoint(step, policy=save),
+                         *[l for l, w in zip(leaves, want) if w])
+
+  # The linearisation's residuals that are inputs of the step are passed on as they are; the
+  # others are outputs of the cond.
+  lin, (out_shape, res_shape) = jax.make_jaxpr(linearized, return_shape=True)(*leaves)
+  n_out = len(jax.tree.leaves(out_shape))
+  index = {v: i for i, v in enumerate(lin.jaxpr.invars)}
+  source = [index.get(v) if isinstance(v, jax_core.Var) else None
+            for v in lin.jaxpr.outvars[n_out:]]
+  made = [s for s, i in zip(jax.tree.leaves(res_shape), source) if i is None]
+
+  def computed(*leaves):
+    outs = jax_core.jaxpr_as_fun(lin)(*leaves)
+    return outs[:n_out], [r for r, i in zip(outs[n_out:], source) if i is None]
+
+  def passed(*leaves):
+    c, xx, _ = jax.tree.unflatten(tree, list(leaves))
+    return jax.tree.leaves(skipped(c, xx)), [jnp.zeros(s.shape, s.dtype) for s in made]
+
+  out, res = jax.lax.cond(active.value, computed, passed, *leaves)
+  res = iter(res)
+  tangent = jax.tree.unflatten(jax.tree.structure(res_shape),
+                               [leaves[i] if i is not None else next(res) for i in source])
+  return (jax.tree.unflatten(jax.tree.structure(out_shape), out),
+          (active.value, tangent, leaves, flags))
 
 
-def _remat_skip_bwd(fn, skipped, res, ct):
-  (active, carry, x, consts), flags = res
-  leaves, tree = jax.tree.flatten((carry, x, consts))
-  want = [f is None for f in jax.tree.leaves(flags, is_leaf=lambda f: f is None or f == ())]
+def _remat_skip_bwd(fn, skipped, save, res, ct):
+  active, tangent, leaves, flags = res
+  tree = jax.tree.structure(flags, is_leaf=_is_flag)
+  want = [f is None for f in jax.tree.leaves(flags, is_leaf=_is_flag)]
   diff_in = [leaf for leaf, w in zip(leaves, want) if w]
-
-  # Only the outputs with a cotangent are differentiated: a symbolic zero is not made real (a
-  # zero times an infinite partial derivative, as at a masked token's entropy, would read NaN),
-  # nor is an integer output's float0.
+  # Only the outputs with a cotangent are transposed: a symbolic zero is not made real (a zero
+  # times an infinite partial derivative, as at a masked token's entropy, would read NaN), nor
+  # is an integer output's float0.
   cts = jax.tree.leaves(ct, is_leaf=lambda c: isinstance(c, SymbolicZero))
   live = [not isinstance(c, SymbolicZero) and jax.typeof(c).dtype != jax.dtypes.float0
           for c in cts]
   floats = [c for c, lv in zip(cts, live) if lv]
+  only_live = lambda outs: [o for o, lv in zip(jax.tree.leaves(outs), live, strict=True) if lv]
 
-  def pullback(f):
-    def grads(floats):
-      def g(*diff):
-        it = iter(diff)
-        c, xx, k = jax.tree.unflatten(tree, [next(it) if w else l for l, w in zip(leaves, want)])
-        return [o for o, lv in zip(jax.tree.leaves(f(c, xx, k)), live, strict=True) if lv]
-      _, vjp = jax.vjp(g, *diff_in)
-      return list(vjp(floats))
-    return grads
+  def through_step(floats):
+    return list(jax.linear_transpose(lambda *t: only_live(tangent(*t)), *diff_in)(floats))
 
-  grads = jax.lax.cond(active, pullback(lambda c, xx, k: fn(c, xx, *k)),
-                       pullback(lambda c, xx, k: skipped(c, xx)), floats)
-  it = iter(grads)
-  c_ct, x_ct, k_ct = jax.tree.unflatten(tree, [next(it) if w else None for w in want])
+  def through_skipped(floats):
+    def passed(*diff):
+      it = iter(diff)
+      c, xx, _ = jax.tree.unflatten(tree, [next(it) if w else l for l, w in zip(leaves, want)])
+      return only_live(skipped(c, xx))
+    return list(jax.vjp(passed, *diff_in)[1](floats))
+
+  grads = iter(jax.lax.cond(active, through_step, through_skipped, floats))
+  c_ct, x_ct, k_ct = jax.tree.unflatten(tree, [next(grads) if w else None for w in want])
   return None, c_ct, x_ct, k_ct
 
 
