@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 from typing import Callable, NamedTuple
 
 from flax import struct
@@ -398,29 +397,13 @@ def skip_step(active: jax.Array, body: Callable, carry, x, skipped: Callable):
   return jax.lax.cond(active, body, skipped, carry, x)
 
 
-# A loop step's matmuls of at least this many FLOPs are kept for its backward pass, smaller ones
-# recomputed: at the cpu scale (none is this large) keeping every matmul was no faster and
-# compiled slower; at the paper scale keeping the large ones is faster (docs/performance.md).
-SAVE_MATMUL_FLOPS = 2 ** 26
-
-
-def large_matmuls_saveable(prim, *avals, **params) -> bool:
-  """A `jax.checkpoint` policy: keep the outputs of matmuls of at least SAVE_MATMUL_FLOPS."""
-  if prim is not jax.lax.dot_general_p:
-    return False
-  (_, contracted), (_, batch) = params["dimension_numbers"]
-  lhs, rhs = avals
-  free = [n for i, n in enumerate(rhs.shape) if i not in contracted and i not in batch]
-  return 2 * lhs.size * math.prod(free) >= SAVE_MATMUL_FLOPS
-
-
 def remat_skip_step(active: jax.Array, body: Callable, carry, x, skipped: Callable,
-                    save: Callable = large_matmuls_saveable):
+                    save: Callable = jax.checkpoint_policies.dots_saveable):
   """`skip_step` under a VJP of its own that keeps only what `save` (a `jax.checkpoint` policy)
   saves of the step: forward, one cond that computes the step and those values (zeros where
   skipped); backward, one cond that recomputes the rest and transposes the step where
-  `active`. The default keeps the large matmuls' outputs and recomputes the rest: the
-  elementwise work, gathers and panoramas (docs/performance.md). Why not
+  `active`. The default keeps the matmuls' outputs and recomputes the elementwise work, gathers
+  and panoramas (docs/performance.md). Why not
   jax.checkpoint around skip_step: the partial evaluation of a cond makes every weight the step
   reads (and the instruction context) a residual output of the recomputing cond, copied at every
   step: at 2048-d features 60 MB per rollout step. Here a saved value that is an input of the
