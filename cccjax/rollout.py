@@ -233,8 +233,8 @@ def _follow(follower, params, world, batch, tokens, tok_mask, key, mode, horizon
     # early_exit=False: the same program, every step computed (t < horizon is always true, and
     # not a constant XLA could fold), so that the two can be compared bit for bit.
     active = jnp.any(~carry[0].stopped) if early_exit else t < horizon
-    # Recomputed in the backward pass from the carry (a step's panorama and attention
-    # intermediates are most of the step's memory).
+    # The step's matmul outputs are kept for the backward pass, the rest recomputed from the
+    # carry (a step's panorama and attention intermediates are most of the step's memory).
     return remat_skip_step(active, body, carry, keys, finished)
 
   prev0 = jnp.full((B,), LOW_START, jnp.int32)
@@ -337,7 +337,7 @@ def sample_paths(sampler: PathSampler, params, world: sim.World, batch: Batch, k
 
     def step(carry, xs):
       active = jnp.any(~carry[0].stopped) if early_exit else xs[1] < T
-      return remat_skip_step(active, body, carry, xs, finished)  # recomputed backward
+      return remat_skip_step(active, body, carry, xs, finished)  # matmuls kept, rest recomputed
 
     (_, _, prefix), (logp, mask) = scan(step, (st0, sampler.start(B), prefix0),
                                         (step_keys(key, T, 2), jnp.arange(T)), python_loop)

@@ -545,8 +545,8 @@ def run_lstms(weights, states, xs: jax.Array, mask: jax.Array, reverse):
     new_c, new_h = _lstm_gates(jnp.einsum("dbh,dhk->dbk", h, w_h) + bias + xw_t, c)
     return (jnp.where(m_t, new_c, c), jnp.where(m_t, new_h, h)), jnp.where(m_t, new_h, 0.0)
 
-  # Rematerialised in the backward pass: saving a step's gates costs ~13 (B, H) arrays per step
-  # (a GB at the paper scale); recomputing them from the carry is cheaper than that traffic on CPU.
+  # Rematerialised in the backward pass but for the matmul: saving a step's gates costs ~13
+  # (B, H) arrays per step (a GB at the paper scale); recomputing them is cheaper on CPU.
   def body(carry, inp):
     padding = lambda carry, inp: (carry, jnp.zeros_like(carry[1]))
     return remat_skip_step(jnp.any(inp[1]), cell, carry, inp, padding)

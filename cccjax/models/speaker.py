@@ -239,7 +239,7 @@ class Speaker:
       # any(~done), not ~all(done): jax has no derivative rule for all (the custom VJP's
       # integer outputs reach it with zero tangents)
       active = jnp.any(~carry[2]) if early_exit else t < max_len
-      return remat_skip_step(active, body, carry, xs, finished)  # recomputed backward
+      return remat_skip_step(active, body, carry, xs, finished)  # matmuls kept, rest recomputed
 
     start = (self.init_carry(b), jnp.full((b,), self.bos, jnp.int32), jnp.zeros((b,), bool))
     # Choice (paper silent): a row that never emits EOS within max_len is not cut with a forced EOS.
