@@ -1023,8 +1023,11 @@ def test_remat_skip_step_keeps_what_its_policy_saves():
   dots_bwd, stacked = loops("dots")
   assert dots_bwd == 2  # dh and dw
   assert (9, 3, 6) in stacked and (9, 6, 6) not in stacked  # h @ w saved, w not stacked
-  dots_bwd, stacked = loops("nothing")
-  assert dots_bwd == 3 and (9, 6, 6) not in stacked
+  dots_bwd, nothing_stacked = loops("nothing")
+  assert dots_bwd == 3 and (9, 6, 6) not in nothing_stacked
+  # One (steps, 3, 6) array more than with nothing saved: h @ w (the unused log output and
+  # the carry have that shape too).
+  assert stacked.count((9, 3, 6)) == nothing_stacked.count((9, 3, 6)) + 1
 
 
 def _eqns(jaxpr):

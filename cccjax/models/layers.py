@@ -429,6 +429,17 @@ def _is_flag(f) -> bool:
   return f is None or f == ()
 
 
+def _wanted(flags) -> list[bool]:
+  """Per input leaf: whether it needs a cotangent (its flag is None)."""
+  return [f is None for f in jax.tree.leaves(flags, is_leaf=_is_flag)]
+
+
+def _with_diff(tree, leaves, want, diff):
+  """(carry, x, consts) with the wanted leaves replaced by `diff`, in order."""
+  it = iter(diff)
+  return jax.tree.unflatten(tree, [next(it) if w else l for l, w in zip(leaves, want)])
+
+
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1, 2))
 def _remat_skip(fn, skipped, save, active, carry, x, consts):
   return jax.lax.cond(active, lambda c, x, k: fn(c, x, *k), lambda c, x, k: skipped(c, x),
@@ -442,12 +453,11 @@ def _remat_skip_fwd(fn, skipped, save, active, carry, x, consts):
                        (carry, x, consts))
   value = lambda t: jax.tree.map(lambda p: p.value, t)
   leaves, tree = jax.tree.flatten(value((carry, x, consts)))
-  want = [f is None for f in jax.tree.leaves(flags, is_leaf=_is_flag)]
+  want = _wanted(flags)
 
   def linearized(*leaves):
     def step(*diff):
-      it = iter(diff)
-      c, xx, k = jax.tree.unflatten(tree, [next(it) if w else l for l, w in zip(leaves, want)])
+      c, xx, k = _with_diff(tree, leaves, want, diff)
       return fn(c, xx, *k)
     return jax.linearize(jax.checkpoint(step, policy=save),
                          *[l for l, w in zip(leaves, want) if w])
@@ -480,7 +490,7 @@ def _remat_skip_fwd(fn, skipped, save, active, carry, x, consts):
 def _remat_skip_bwd(fn, skipped, save, res, ct):
   active, tangent, leaves, flags = res
   tree = jax.tree.structure(flags, is_leaf=_is_flag)
-  want = [f is None for f in jax.tree.leaves(flags, is_leaf=_is_flag)]
+  want = _wanted(flags)
   diff_in = [leaf for leaf, w in zip(leaves, want) if w]
   # Only the outputs with a cotangent are transposed: a symbolic zero is not made real (a zero
   # times an infinite partial derivative, as at a masked token's entropy, would read NaN), nor
@@ -496,8 +506,7 @@ def _remat_skip_bwd(fn, skipped, save, res, ct):
 
   def through_skipped(floats):
     def passed(*diff):
-      it = iter(diff)
-      c, xx, _ = jax.tree.unflatten(tree, [next(it) if w else l for l, w in zip(leaves, want)])
+      c, xx, _ = _with_diff(tree, leaves, want, diff)
       return only_live(skipped(c, xx))
     return list(jax.vjp(passed, *diff_in)[1](floats))
 
