@@ -19,19 +19,21 @@ from cccjax import sim
 from cccjax.constants import LOW_STOP, NUM_VIEWS
 from cccjax.data.r2r import Batch
 from cccjax.models.follower import LOW_START, Follower, LowInput
-from cccjax.models.layers import Panoramas, argmax, categorical, remat_skip_step, step_keys
+from cccjax.models.layers import (Panoramas, argmax, categorical, remat_skip_step, skip_scan,
+                                  step_keys)
 from cccjax.models.sampler import PathSampler
 
 MODES = ("teacher", "sample", "greedy")
 
 
-def scan(body, carry, xs, python_loop: bool = False):
-  """`lax.scan`, or the same body in a Python loop (for checking the two agree)."""
+def scan(active, body, carry, xs, skipped, python_loop: bool = False):
+  """`layers.skip_scan`, or the same steps in a Python loop (for checking the two agree)."""
   if not python_loop:
-    return jax.lax.scan(body, carry, xs)
+    return skip_scan(active, body, carry, xs, skipped)
   outs = []
   for t in range(len(jax.tree.leaves(xs)[0])):
-    carry, out = body(carry, jax.tree.map(lambda x: x[t], xs))
+    x = jax.tree.map(lambda x: x[t], xs)
+    carry, out = remat_skip_step(active(carry, x), body, carry, x, skipped)
     outs.append(out)
   return carry, jax.tree.map(lambda *x: jnp.stack(x), *outs)
 
@@ -188,7 +190,8 @@ def _follow(follower, params, world, batch, tokens, tok_mask, key, mode, horizon
   st0 = sim.reset(world, batch.scan, batch.start, batch.heading, batch.goal)
   B = st0.node.shape[0]
 
-  def body(carry, keys):  # keys: (2,) this step's dropout and sampling keys
+  def body(carry, xs):  # xs: this step's (2,) dropout and sampling keys, and its index
+    keys = xs[0]
     st, fs, prev = carry
     visual = scene_visual(world, st, scene)
     if low:
@@ -222,24 +225,23 @@ def _follow(follower, params, world, batch, tokens, tok_mask, key, mode, horizon
            reward, running, new.node, new.view, running & (action != stop))
     return (new, fs, action), out
 
-  def finished(carry, keys):  # what `body` returns once every episode has stopped
+  def finished(carry, xs):  # what `body` returns once every episode has stopped
     st = carry[0]
     zero, no = jnp.zeros((B,), jnp.float32), jnp.zeros((B,), bool)
     return carry, (jnp.full((B,), stop, jnp.int32), zero, zero, zero, zero, no, st.node, st.view,
                    no)
 
-  def step(carry, xs):
-    keys, t = xs
+  def active(carry, xs):
     # early_exit=False: the same program, every step computed (t < horizon is always true, and
     # not a constant XLA could fold), so that the two can be compared bit for bit.
-    active = jnp.any(~carry[0].stopped) if early_exit else t < horizon
-    # The step's matmul outputs are kept for the backward pass, the rest recomputed from the
-    # carry (a step's panorama and attention intermediates are most of the step's memory).
-    return remat_skip_step(active, body, carry, keys, finished)
+    return jnp.any(~carry[0].stopped) if early_exit else xs[1] < horizon
 
+  # The steps' matmul outputs are kept for the backward pass, the rest recomputed from the
+  # carry (a step's panorama and attention intermediates are most of the step's memory).
   prev0 = jnp.full((B,), LOW_START, jnp.int32)
-  (final, fs, prev), out = scan(step, (st0, fstate, prev0),
-                                (step_keys(key, horizon, 2), jnp.arange(horizon)), python_loop)
+  (final, fs, prev), out = scan(active, body, (st0, fstate, prev0),
+                                (step_keys(key, horizon, 2), jnp.arange(horizon)), finished,
+                                python_loop)
   action, logp, ent, value, reward, mask, nodes, views, valid = out
   # Bootstrap value for episodes still running at the horizon: one more critic evaluation.
   visual = scene_visual(world, final, scene)
@@ -335,12 +337,12 @@ def sample_paths(sampler: PathSampler, params, world: sim.World, batch: Batch, k
     def finished(carry, xs):
       return carry, (jnp.zeros((B,), jnp.float32), jnp.zeros((B,), bool))
 
-    def step(carry, xs):
-      active = jnp.any(~carry[0].stopped) if early_exit else xs[1] < T
-      return remat_skip_step(active, body, carry, xs, finished)  # matmuls kept, rest recomputed
+    def active(carry, xs):
+      return jnp.any(~carry[0].stopped) if early_exit else xs[1] < T
 
-    (_, _, prefix), (logp, mask) = scan(step, (st0, sampler.start(B), prefix0),
-                                        (step_keys(key, T, 2), jnp.arange(T)), python_loop)
+    (_, _, prefix), (logp, mask) = scan(active, body, (st0, sampler.start(B), prefix0),
+                                        (step_keys(key, T, 2), jnp.arange(T)), finished,
+                                        python_loop)  # matmuls kept, rest recomputed
     length = 1 + mask.sum(0).astype(jnp.int32)
     last = jnp.take_along_axis(prefix, (length - 1)[:, None], 1)
     nodes = jnp.where(jnp.arange(T + 1)[None] < length[:, None], prefix, last)

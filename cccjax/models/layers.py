@@ -8,6 +8,7 @@ an `nn.scan`: parameters are shared over time and one compile serves every seque
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 from typing import Callable, NamedTuple
@@ -518,6 +519,196 @@ def _remat_skip_bwd(fn, skipped, save, res, ct):
 _remat_skip.defvjp(_remat_skip_fwd, _remat_skip_bwd, symbolic_zeros=True)
 
 
+# --------------------------------------------------------------------------------------------------
+# Loops whose invariants' gradients are formed after them
+#
+# A scan's backward pass adds the gradient of every value its body closes over into a carry of
+# that value's size, at every step: for a weight W read by x_t @ W, one (I, B) x (B, O) product
+# per step and an (I, O) add (at the paper scale and 2048-d features the rollout LSTM's is 17 MB
+# per step; the instruction context's, one (B, L, H) add per step). `skip_scan` takes such
+# products' step values out of the loop instead, and forms their gradient after it as one
+# product over every step (the weights' time and batch axes contracted together).
+
+
+def skip_scan(active: Callable, body: Callable, carry, xs, skipped: Callable,
+              save: Callable = jax.checkpoint_policies.dots_saveable):
+  """`lax.scan` of `remat_skip_step(active(carry, x), body, carry, x, skipped, save)` over the
+  leading axis of xs, with the gradients of the values `body` closes over that a dot_general
+  reads directly (the step's weights, the instruction context) formed after the loop: the
+  backward loop hands out each such product's step operand and output cotangent, and their
+  product over all steps is taken once. Values are lax.scan's bit for bit; gradients equal up
+  to the order of summation. `active` and `skipped` may close over no traced value."""
+  x0 = jax.tree.map(lambda v: jax.ShapeDtypeStruct(v.shape[1:], v.dtype), xs)
+  closed, out_shape = jax.make_jaxpr(body, return_shape=True)(carry, x0)
+  loop = _Loop(closed.jaxpr, jax.tree.structure(out_shape), active, skipped, save)
+  return _skip_scan(loop, carry, xs, tuple(closed.consts))
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class _Loop:
+  jaxpr: jax_core.Jaxpr  # the body's, its closed-over values as constvars
+  out_tree: jax.tree_util.PyTreeDef
+  active: Callable
+  skipped: Callable
+  save: Callable
+
+  def body(self, jaxpr=None, consts=()):
+    """`body` as a function (carry, x) -> (carry, y); given `_tap_dots`' rewrite, (carry, x,
+    *taps) -> (carry, (y, [the step operands]))."""
+    n_out = len(self.jaxpr.outvars)
+
+    def fn(c, x, *taps):
+      outs = jax_core.jaxpr_as_fun(jax_core.ClosedJaxpr(jaxpr or self.jaxpr, consts))(
+          *jax.tree.leaves((c, x)), *taps)
+      new, y = jax.tree.unflatten(self.out_tree, outs[:n_out])
+      return (new, y) if jaxpr is None else (new, (y, list(outs[n_out:])))
+    return fn
+
+
+class _Tap(NamedTuple):
+  const: int  # which constvar the product reads
+  side: int  # its operand position (0: lhs)
+  operand: int  # which extra output is the step's operand
+  params: dict  # the dot_general's
+
+
+def _tap_dots(jaxpr: jax_core.Jaxpr, defer: tuple[int, ...]):
+  """jaxpr with every dot_general that reads one of the constvars `defer` directly (and a step
+  value as its other operand) computed from the stopped constvar plus a new input, the tap, the
+  product's output size: the tap's cotangent is the product's, and the const's gradient through
+  it is left to the caller, which gets the step operand as a new output. Returns the rewrite,
+  the taps (`_Tap`), the taps' avals and the constvars read by nothing else (they need no
+  cotangent from the step)."""
+  targets = {jaxpr.constvars[i]: i for i in defer}
+  constvars = set(jaxpr.constvars)
+  eqns, taps, tap_vars, operands = [], [], [], {}
+  elsewhere = {targets[v] for v in jaxpr.outvars if isinstance(v, jax_core.Var) and v in targets}
+  for eqn in jaxpr.eqns:
+    if not _tappable(eqn, targets, constvars):
+      elsewhere |= {targets[v] for v in eqn.invars if isinstance(v, jax_core.Var) and v in targets}
+      eqns.append(eqn)
+      continue
+    side = 0 if eqn.invars[0] in targets else 1
+    const, other = eqn.invars[side], eqn.invars[1 - side]
+    stopped, product = jax_core.Var(const.aval), jax_core.Var(eqn.outvars[0].aval)
+    tap = jax_core.Var(eqn.outvars[0].aval)
+    new = lambda ins, outs, prim, params: jax_core.new_jaxpr_eqn(
+        ins, outs, prim, params, jax_core.no_effects, eqn.source_info, eqn.ctx)
+    ops = [stopped, other] if side == 0 else [other, stopped]
+    eqns += [new([const], [stopped], jax_core.primitives.stop_gradient_p, {}),
+             new(ops, [product], eqn.primitive, eqn.params),
+             new([product, tap], eqn.outvars, jax_core.primitives.add_p, {})]
+    operands.setdefault(other, len(operands))
+    taps.append(_Tap(targets[const], side, operands[other], dict(eqn.params)))
+    tap_vars.append(tap)
+  rewritten = jax_core.Jaxpr(jaxpr.constvars, list(jaxpr.invars) + tap_vars,
+                             list(jaxpr.outvars) + list(operands), eqns, jaxpr.effects,
+                             jaxpr.debug_info.with_unknown_names())
+  return rewritten, taps, [v.aval for v in tap_vars], {t.const for t in taps} - elsewhere
+
+
+def _tappable(eqn, targets, constvars) -> bool:
+  # A dot_general of one deferred const and one step value (not a literal, not another const)
+  # whose output is used.
+  if (eqn.primitive is not jax_core.primitives.dot_general_p
+      or isinstance(eqn.outvars[0], jax_core.DropVar)
+      or any(isinstance(v, jax_core.Literal) for v in eqn.invars)):
+    return False
+  a, b = eqn.invars
+  return (a in targets) != (b in targets) and (a in targets or a not in constvars) and (
+      b in targets or b not in constvars)
+
+
+def _plain_step(loop: _Loop, consts):
+  fn = loop.body(consts=consts)
+  return lambda c, x: jax.lax.cond(loop.active(c, x), fn, loop.skipped, c, x)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(0,))
+def _skip_scan(loop, carry, xs, consts):
+  return jax.lax.scan(_plain_step(loop, consts), carry, xs)
+
+
+def _deferred(flags) -> tuple[int, ...]:
+  """The constvars whose products `_tap_dots` rewrites: those that need a cotangent."""
+  return tuple(i for i, w in enumerate(_wanted(flags[2])) if w)
+
+
+def _step_wanted(flags, only_tapped) -> list[bool]:
+  """Per input leaf: whether the loop's steps give it a cotangent (wanted, and not a const that
+  only deferred products read)."""
+  want = _wanted(flags)
+  first = len(want) - len(flags[2])
+  return [w and not (j >= first and j - first in only_tapped) for j, w in enumerate(want)]
+
+
+def _skip_scan_fwd(loop, carry, xs, consts):
+  flags = jax.tree.map(lambda p: None if p.perturbed and _is_float(p.value) else (),
+                       (carry, xs, consts))
+  value = lambda t: jax.tree.map(lambda p: p.value, t)
+  leaves, tree = jax.tree.flatten(value((carry, xs, consts)))
+  tapped, taps, tap_avals, only_tapped = _tap_dots(loop.jaxpr, _deferred(flags))
+  want = _step_wanted(flags, only_tapped)
+  n_out, length = len(loop.jaxpr.outvars), jax.tree.leaves(xs)[0].value.shape[0]
+
+  def run(diff, tap_xs):
+    c, x, k = _with_diff(tree, leaves, want, diff)
+    fn = loop.body(tapped, k)
+
+    def skipped(c, xt):
+      new, y = loop.skipped(c, xt[0])
+      return new, (y, [jnp.zeros(v.aval.shape, v.aval.dtype) for v in tapped.outvars[n_out:]])
+
+    def step(c, xt):
+      return remat_skip_step(loop.active(c, xt[0]), lambda c, xt: fn(c, xt[0], *xt[1]), c, xt,
+                             skipped, loop.save)
+    new, (ys, operands) = jax.lax.scan(step, c, (x, tap_xs))
+    return (new, ys), operands
+
+  tap_xs = [jnp.zeros((length,) + a.shape, a.dtype) for a in tap_avals]
+  diff = [l for l, w in zip(leaves, want) if w]
+  out, tangent, operands = jax.linearize(run, diff, tap_xs, has_aux=True)
+  return out, (tangent, diff, tap_xs, operands, flags)
+
+
+def _skip_scan_bwd(loop, res, ct):
+  tangent, diff, tap_xs, operands, flags = res
+  tree = jax.tree.structure(flags, is_leaf=_is_flag)
+  _, taps, _, only_tapped = _tap_dots(loop.jaxpr, _deferred(flags))
+  want, step_want = _wanted(flags), _step_wanted(flags, only_tapped)
+  # Only the outputs with a cotangent are transposed (as in _remat_skip_bwd): the loop's
+  # transpose then passes symbolic zeros, not zeros times an infinite partial derivative.
+  cts = jax.tree.leaves(ct, is_leaf=lambda c: isinstance(c, SymbolicZero))
+  live = [not isinstance(c, SymbolicZero) and jax.typeof(c).dtype != jax.dtypes.float0
+          for c in cts]
+  only_live = lambda outs: [o for o, lv in zip(jax.tree.leaves(outs), live, strict=True) if lv]
+  diff_ct, tap_ct = jax.linear_transpose(lambda d, t: only_live(tangent(d, t)), diff, tap_xs)(
+      [c for c, lv in zip(cts, live) if lv])
+  # Each deferred product's gradient w.r.t. its const over every step at once: a linear map of
+  # the const, vmapped over the step operands (T, ...), transposed at the output cotangents
+  # (T, ...): one dot_general that contracts the time axis with the others.
+  deferred = collections.defaultdict(list)
+  for tap, dy in zip(taps, tap_ct):
+    def over_steps(k, tap=tap, a=operands[tap.operand]):
+      dot = lambda at: jax_core.primitives.dot_general_p.bind(
+          *((k, at) if tap.side == 0 else (at, k)), **tap.params)
+      return jax.vmap(dot)(a)
+    aval = loop.jaxpr.constvars[tap.const].aval
+    deferred[tap.const].append(jax.linear_transpose(
+        over_steps, jax.ShapeDtypeStruct(aval.shape, aval.dtype))(dy)[0])
+  first_const = len(want) - len(loop.jaxpr.constvars)
+  grads, leaves = iter(diff_ct), []
+  for j, w in enumerate(step_want):
+    g = next(grads) if w else None
+    for d in deferred.get(j - first_const, ()):
+      g = d if g is None else g + d
+    leaves.append(g)
+  return jax.tree.unflatten(tree, leaves)
+
+
+_skip_scan.defvjp(_skip_scan_fwd, _skip_scan_bwd, symbolic_zeros=True)
+
+
 def _lstm_gates(y: jax.Array, c: jax.Array) -> tuple[jax.Array, jax.Array]:
   """The new (c, h) from the pre-activations y (..., 4H) in the cell's gate order (i, f, g, o)."""
   i, f, g, o = jnp.split(y, 4, axis=-1)
@@ -556,12 +747,10 @@ def run_lstms(weights, states, xs: jax.Array, mask: jax.Array, reverse):
 
   # Rematerialised in the backward pass but for the matmul: saving a step's gates costs ~13
   # (B, H) arrays per step (a GB at the paper scale); recomputing them is cheaper on CPU.
-  def body(carry, inp):
-    padding = lambda carry, inp: (carry, jnp.zeros_like(carry[1]))
-    return remat_skip_step(jnp.any(inp[1]), cell, carry, inp, padding)
-
+  padding = lambda carry, inp: (carry, jnp.zeros_like(carry[1]))
   init = (jnp.stack([s.c for s in states]), jnp.stack([s.h for s in states]))
-  (c, h), out = jax.lax.scan(body, init, (xw, m))  # out: (L, D, B, H)
+  (c, h), out = skip_scan(lambda carry, inp: jnp.any(inp[1]), cell, init, (xw, m),
+                          padding)  # out: (L, D, B, H)
   finals = [LSTMState(c[d], h[d]) for d in range(D)]
   return finals, [flip(jnp.moveaxis(out[:, d], 0, 1), d) for d in range(D)]
 

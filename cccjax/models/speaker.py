@@ -17,7 +17,7 @@ import jax.numpy as jnp
 from cccjax.constants import ANGLE_DIM, EOS, NUM_VIEWS, PAD, UNK
 from cccjax.models.layers import (Dropout, FeatureDropout, LSTM, LSTMState, ModelConfig, SeqEncoder,
                                   SoftDotAttention, argmax, categorical, check_view_dim, prepare,
-                                  remat_skip_step, rngs_for, sequence_dropout, step_keys,
+                                  rngs_for, sequence_dropout, skip_scan, step_keys,
                                   zero_state)
 
 
@@ -234,18 +234,17 @@ class Speaker:
       zero = jnp.zeros((b,), jnp.float32)
       return carry, (jnp.full((b,), PAD, jnp.int32), jnp.zeros((b,), bool), zero, zero)
 
-    def step(carry, xs):
-      t = xs[1]  # early_exit=False: every step computed (as rollout.follow)
+    def active(carry, xs):  # early_exit=False: every step computed (as rollout.follow)
       # any(~done), not ~all(done): jax has no derivative rule for all (the custom VJP's
       # integer outputs reach it with zero tangents)
-      active = jnp.any(~carry[2]) if early_exit else t < max_len
-      return remat_skip_step(active, body, carry, xs, finished)  # matmuls kept, rest recomputed
+      return jnp.any(~carry[2]) if early_exit else xs[1] < max_len
 
     start = (self.init_carry(b), jnp.full((b,), self.bos, jnp.int32), jnp.zeros((b,), bool))
     # Choice (paper silent): a row that never emits EOS within max_len is not cut with a forced EOS.
     with jax.named_scope("speaker_decode"):  # names the ops in profiles
-      _, (toks, valid, logp, ent) = jax.lax.scan(
-          step, start, (step_keys(sample_key, max_len - 1, 1)[:, 0], jnp.arange(max_len - 1)))
+      _, (toks, valid, logp, ent) = skip_scan(  # matmuls kept, rest recomputed
+          active, body, start, (step_keys(sample_key, max_len - 1, 1)[:, 0],
+                                jnp.arange(max_len - 1)), finished)
     toks, valid, logp, ent = (x.T for x in (toks, valid, logp, ent))  # time-major -> (B, Lmax-1)
     tokens = jnp.concatenate([jnp.full((b, 1), self.bos, jnp.int32), toks], axis=1)
     tok_mask = jnp.concatenate([jnp.ones((b, 1), bool), valid], axis=1)
