@@ -1049,7 +1049,7 @@ def _skip_scan_loss(scan, w, u, h0, xs, table):
     return (h, n + 1), (h.sum(-1), jnp.sqrt(jnp.maximum(h, 0.0)))
 
   def skipped(carry, x):
-    return carry, (jnp.zeros((3,), jnp.float32), jnp.zeros((3, 6), jnp.float32))
+    return carry, (jnp.zeros((3,), jnp.float32), jnp.zeros((3, 16), jnp.float32))
 
   (h, n), (out, _) = scan(lambda carry, x: carry[1] < 5, body, (h0, jnp.int32(0)), xs, skipped)
   return (h ** 2).sum() + (out ** 3).sum(), n
@@ -1060,16 +1060,17 @@ def _remat_skip_scan(active, body, carry, xs, skipped):
   return jax.lax.scan(lambda c, x: remat_skip_step(active(c, x), body, c, x, skipped), carry, xs)
 
 
-def test_skip_scan_is_a_scan_of_remat_skip_steps_with_the_weights_gradients_after_it():
+def test_skip_scan_is_a_scan_of_remat_skip_steps_with_the_weights_gradients_after_it(monkeypatch):
   """layers.skip_scan: the values of a lax.scan of remat_skip_step bit for bit, its gradients to
   float rounding (NaN-free where an unused output has an infinite partial derivative); the
   weights' gradients are products after the loop, not in the backward loop (where the scan of
-  remat_skip_step has one per weight and step)."""
+  remat_skip_step has one per weight and step), unless the step values are too large."""
+  from cccjax.models import layers
   from cccjax.models.layers import skip_scan
   k1, k2, k3, k4 = jax.random.split(jax.random.key(0), 4)
-  w, u = jax.random.normal(k1, (6, 6)) * 0.5, jax.random.normal(k4, (6, 6)) * 0.3
+  w, u = jax.random.normal(k1, (16, 16)) * 0.3, jax.random.normal(k4, (16, 16)) * 0.2
   table = jnp.arange(12, dtype=jnp.int32).reshape(3, 4) % 5
-  xs, h0 = jax.random.normal(k2, (9, 3, 6)), jax.random.normal(k3, (3, 6))
+  xs, h0 = jax.random.normal(k2, (9, 3, 16)), jax.random.normal(k3, (3, 16))
   loss = lambda scan: lambda w, u, h: _skip_scan_loss(scan, w, u, h, xs, table)
   grad = lambda scan: jax.jit(jax.value_and_grad(loss(scan), (0, 1, 2), has_aux=True))(w, u, h0)
   (v_new, n_new), g_new = grad(skip_scan)
@@ -1084,10 +1085,10 @@ def test_skip_scan_is_a_scan_of_remat_skip_steps_with_the_weights_gradients_afte
   only_h = lambda scan: jax.jit(jax.grad(lambda h: loss(scan)(w, u, h)[0]))(h0)
   np.testing.assert_allclose(only_h(skip_scan), only_h(_remat_skip_scan), rtol=1e-5, atol=1e-6)
 
-  def weight_work(scan):  # (6, 6) products and adds in the backward loop, products after it
+  def weight_work(scan):  # (16, 16) products and adds in the backward loop, products after it
     jaxpr = jax.make_jaxpr(jax.grad(lambda w, u: loss(scan)(w, u, h0)[0], (0, 1)))(w, u)
     bwd = [e for e in jaxpr.jaxpr.eqns if e.primitive.name == "scan"][-1]
-    count = lambda es, prim: sum(e.primitive.name == prim and e.outvars[0].aval.shape == (6, 6)
+    count = lambda es, prim: sum(e.primitive.name == prim and e.outvars[0].aval.shape == (16, 16)
                                  for e in es)
     in_loop = list(_eqns(bwd.params["jaxpr"].jaxpr))
     return (count(in_loop, "dot_general"), count(in_loop, "add_any"),
@@ -1097,3 +1098,6 @@ def test_skip_scan_is_a_scan_of_remat_skip_steps_with_the_weights_gradients_afte
   assert (dots, after) == (2, 0) and adds >= 2  # dw and du at every step, added into the carry
   # Once, over every step; in the loop only the add of w's elementwise read (w[0]).
   assert weight_work(skip_scan) == (0, 1, 2)
+  # 9 steps of (3, 16) float32 operands, taps and cotangents: 5,184 bytes per product.
+  monkeypatch.setattr(layers, "DEFER_MAX_BYTES", 5183)  # now too large: left in the loop
+  assert weight_work(skip_scan) == (dots, adds, after)

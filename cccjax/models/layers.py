@@ -11,6 +11,7 @@ from __future__ import annotations
 import collections
 import dataclasses
 import functools
+import math
 from typing import Callable, NamedTuple
 
 from flax import struct
@@ -536,8 +537,9 @@ def skip_scan(active: Callable, body: Callable, carry, xs, skipped: Callable,
   leading axis of xs, with the gradients of the values `body` closes over that a dot_general
   reads directly (the step's weights, the instruction context) formed after the loop: the
   backward loop hands out each such product's step operand and output cotangent, and their
-  product over all steps is taken once. Values are lax.scan's bit for bit; gradients equal up
-  to the order of summation. `active` and `skipped` may close over no traced value."""
+  product over all steps is taken once (where those stacks take at most DEFER_MAX_BYTES).
+  Values are lax.scan's bit for bit; gradients equal up to the order of summation. `active`
+  and `skipped` may close over no traced value."""
   x0 = jax.tree.map(lambda v: jax.ShapeDtypeStruct(v.shape[1:], v.dtype), xs)
   closed, out_shape = jax.make_jaxpr(body, return_shape=True)(carry, x0)
   loop = _Loop(closed.jaxpr, jax.tree.structure(out_shape), active, skipped, save)
@@ -572,7 +574,7 @@ class _Tap(NamedTuple):
   params: dict  # the dot_general's
 
 
-def _tap_dots(jaxpr: jax_core.Jaxpr, defer: tuple[int, ...]):
+def _tap_dots(jaxpr: jax_core.Jaxpr, defer: tuple[int, ...], length: int):
   """jaxpr with every dot_general that reads one of the constvars `defer` directly (and a step
   value as its other operand) computed from the stopped constvar plus a new input, the tap, the
   product's output size: the tap's cotangent is the product's, and the const's gradient through
@@ -584,7 +586,7 @@ def _tap_dots(jaxpr: jax_core.Jaxpr, defer: tuple[int, ...]):
   eqns, taps, tap_vars, operands = [], [], [], {}
   elsewhere = {targets[v] for v in jaxpr.outvars if isinstance(v, jax_core.Var) and v in targets}
   for eqn in jaxpr.eqns:
-    if not _tappable(eqn, targets, constvars):
+    if not _tappable(eqn, targets, constvars, length):
       elsewhere |= {targets[v] for v in eqn.invars if isinstance(v, jax_core.Var) and v in targets}
       eqns.append(eqn)
       continue
@@ -607,16 +609,27 @@ def _tap_dots(jaxpr: jax_core.Jaxpr, defer: tuple[int, ...]):
   return rewritten, taps, [v.aval for v in tap_vars], {t.const for t in taps} - elsewhere
 
 
-def _tappable(eqn, targets, constvars) -> bool:
+# A deferred product stacks its step operand, its tap and its output cotangent for every step of
+# the loop. Above this many bytes it is left in the loop: at the CCC step's batches (320 routes
+# by 80 tokens at 2048-d features) the stacks cost 4 GB; at rcm_base paper-64 the largest are
+# 94 MB, the LSTMs' over 80 tokens (docs/performance.md).
+DEFER_MAX_BYTES = 128 * 2 ** 20
+
+
+def _tappable(eqn, targets, constvars, length: int) -> bool:
   # A dot_general of one deferred const and one step value (not a literal, not another const)
-  # whose output is used.
+  # whose output is used, with stacks of at most DEFER_MAX_BYTES over `length` steps.
   if (eqn.primitive is not jax_core.primitives.dot_general_p
       or isinstance(eqn.outvars[0], jax_core.DropVar)
       or any(isinstance(v, jax_core.Literal) for v in eqn.invars)):
     return False
   a, b = eqn.invars
-  return (a in targets) != (b in targets) and (a in targets or a not in constvars) and (
-      b in targets or b not in constvars)
+  if not ((a in targets) != (b in targets) and (a in targets or a not in constvars)
+          and (b in targets or b not in constvars)):
+    return False
+  other, out = b if a in targets else a, eqn.outvars[0]
+  nbytes = lambda v: math.prod(v.aval.shape) * v.aval.dtype.itemsize
+  return length * (nbytes(other) + 2 * nbytes(out)) <= DEFER_MAX_BYTES
 
 
 def _plain_step(loop: _Loop, consts):
@@ -647,9 +660,9 @@ def _skip_scan_fwd(loop, carry, xs, consts):
                        (carry, xs, consts))
   value = lambda t: jax.tree.map(lambda p: p.value, t)
   leaves, tree = jax.tree.flatten(value((carry, xs, consts)))
-  tapped, taps, tap_avals, only_tapped = _tap_dots(loop.jaxpr, _deferred(flags))
-  want = _step_wanted(flags, only_tapped)
   n_out, length = len(loop.jaxpr.outvars), jax.tree.leaves(xs)[0].value.shape[0]
+  tapped, taps, tap_avals, only_tapped = _tap_dots(loop.jaxpr, _deferred(flags), length)
+  want = _step_wanted(flags, only_tapped)
 
   def run(diff, tap_xs):
     c, x, k = _with_diff(tree, leaves, want, diff)
@@ -668,13 +681,14 @@ def _skip_scan_fwd(loop, carry, xs, consts):
   tap_xs = [jnp.zeros((length,) + a.shape, a.dtype) for a in tap_avals]
   diff = [l for l, w in zip(leaves, want) if w]
   out, tangent, operands = jax.linearize(run, diff, tap_xs, has_aux=True)
-  return out, (tangent, diff, tap_xs, operands, flags)
+  steps = jnp.zeros((length, 0), jnp.int8)  # the loop's length, as a static shape
+  return out, (tangent, diff, tap_xs, operands, steps, flags)
 
 
 def _skip_scan_bwd(loop, res, ct):
-  tangent, diff, tap_xs, operands, flags = res
+  tangent, diff, tap_xs, operands, steps, flags = res
   tree = jax.tree.structure(flags, is_leaf=_is_flag)
-  _, taps, _, only_tapped = _tap_dots(loop.jaxpr, _deferred(flags))
+  _, taps, _, only_tapped = _tap_dots(loop.jaxpr, _deferred(flags), steps.shape[0])
   want, step_want = _wanted(flags), _step_wanted(flags, only_tapped)
   # Only the outputs with a cotangent are transposed (as in _remat_skip_bwd): the loop's
   # transpose then passes symbolic zeros, not zeros times an infinite partial derivative.
