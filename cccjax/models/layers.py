@@ -436,6 +436,26 @@ def _wanted(flags) -> list[bool]:
   return [f is None for f in jax.tree.leaves(flags, is_leaf=_is_flag)]
 
 
+def _primals(args):
+  """A custom VJP's (symbolic-zero) primal inputs as (flags, leaves, tree). Which inputs need a
+  cotangent is static, so it travels as the residuals' tree structure: flags holds None where
+  one is wanted (a perturbed float), () where not."""
+  flags = jax.tree.map(lambda p: None if p.perturbed and _is_float(p.value) else (), args)
+  leaves, tree = jax.tree.flatten(jax.tree.map(lambda p: p.value, args))
+  return flags, leaves, tree
+
+
+def _live(ct):
+  """The cotangents to transpose, and a function picking the matching outputs: a symbolic zero
+  is not made real (a zero times an infinite partial derivative, as at a masked token's
+  entropy, would read NaN), nor is an integer output's float0."""
+  cts = jax.tree.leaves(ct, is_leaf=lambda c: isinstance(c, SymbolicZero))
+  live = [not isinstance(c, SymbolicZero) and jax.typeof(c).dtype != jax.dtypes.float0
+          for c in cts]
+  only_live = lambda outs: [o for o, lv in zip(jax.tree.leaves(outs), live, strict=True) if lv]
+  return [c for c, lv in zip(cts, live) if lv], only_live
+
+
 def _with_diff(tree, leaves, want, diff):
   """(carry, x, consts) with the wanted leaves replaced by `diff`, in order."""
   it = iter(diff)
@@ -449,12 +469,7 @@ def _remat_skip(fn, skipped, save, active, carry, x, consts):
 
 
 def _remat_skip_fwd(fn, skipped, save, active, carry, x, consts):
-  # Which inputs need a cotangent is static, so it travels as the residuals' tree structure:
-  # None where one is wanted, () where not.
-  flags = jax.tree.map(lambda p: None if p.perturbed and _is_float(p.value) else (),
-                       (carry, x, consts))
-  value = lambda t: jax.tree.map(lambda p: p.value, t)
-  leaves, tree = jax.tree.flatten(value((carry, x, consts)))
+  flags, leaves, tree = _primals((carry, x, consts))
   want = _wanted(flags)
 
   def linearized(*leaves):
@@ -494,14 +509,7 @@ def _remat_skip_bwd(fn, skipped, save, res, ct):
   tree = jax.tree.structure(flags, is_leaf=_is_flag)
   want = _wanted(flags)
   diff_in = [leaf for leaf, w in zip(leaves, want) if w]
-  # Only the outputs with a cotangent are transposed: a symbolic zero is not made real (a zero
-  # times an infinite partial derivative, as at a masked token's entropy, would read NaN), nor
-  # is an integer output's float0.
-  cts = jax.tree.leaves(ct, is_leaf=lambda c: isinstance(c, SymbolicZero))
-  live = [not isinstance(c, SymbolicZero) and jax.typeof(c).dtype != jax.dtypes.float0
-          for c in cts]
-  floats = [c for c, lv in zip(cts, live) if lv]
-  only_live = lambda outs: [o for o, lv in zip(jax.tree.leaves(outs), live, strict=True) if lv]
+  floats, only_live = _live(ct)  # only the outputs with a cotangent are transposed
 
   def through_step(floats):
     return list(jax.linear_transpose(lambda *t: only_live(tangent(*t)), *diff_in)(floats))
@@ -542,7 +550,8 @@ def skip_scan(active: Callable, body: Callable, carry, xs, skipped: Callable,
   and `skipped` may close over no traced value."""
   x0 = jax.tree.map(lambda v: jax.ShapeDtypeStruct(v.shape[1:], v.dtype), xs)
   closed, out_shape = jax.make_jaxpr(body, return_shape=True)(carry, x0)
-  loop = _Loop(closed.jaxpr, jax.tree.structure(out_shape), active, skipped, save)
+  length = jax.tree.leaves(xs)[0].shape[0]
+  loop = _Loop(closed.jaxpr, jax.tree.structure(out_shape), active, skipped, save, length)
   return _skip_scan(loop, carry, xs, tuple(closed.consts))
 
 
@@ -553,6 +562,7 @@ class _Loop:
   active: Callable
   skipped: Callable
   save: Callable
+  length: int  # of the loop
 
   def body(self, jaxpr=None, consts=()):
     """`body` as a function (carry, x) -> (carry, y); given `_tap_dots`' rewrite, (carry, x,
@@ -656,12 +666,9 @@ def _step_wanted(flags, only_tapped) -> list[bool]:
 
 
 def _skip_scan_fwd(loop, carry, xs, consts):
-  flags = jax.tree.map(lambda p: None if p.perturbed and _is_float(p.value) else (),
-                       (carry, xs, consts))
-  value = lambda t: jax.tree.map(lambda p: p.value, t)
-  leaves, tree = jax.tree.flatten(value((carry, xs, consts)))
-  n_out, length = len(loop.jaxpr.outvars), jax.tree.leaves(xs)[0].value.shape[0]
-  tapped, taps, tap_avals, only_tapped = _tap_dots(loop.jaxpr, _deferred(flags), length)
+  flags, leaves, tree = _primals((carry, xs, consts))
+  n_out = len(loop.jaxpr.outvars)
+  tapped, taps, tap_avals, only_tapped = _tap_dots(loop.jaxpr, _deferred(flags), loop.length)
   want = _step_wanted(flags, only_tapped)
 
   def run(diff, tap_xs):
@@ -678,26 +685,20 @@ def _skip_scan_fwd(loop, carry, xs, consts):
     new, (ys, operands) = jax.lax.scan(step, c, (x, tap_xs))
     return (new, ys), operands
 
-  tap_xs = [jnp.zeros((length,) + a.shape, a.dtype) for a in tap_avals]
+  tap_xs = [jnp.zeros((loop.length,) + a.shape, a.dtype) for a in tap_avals]
   diff = [l for l, w in zip(leaves, want) if w]
   out, tangent, operands = jax.linearize(run, diff, tap_xs, has_aux=True)
-  steps = jnp.zeros((length, 0), jnp.int8)  # the loop's length, as a static shape
-  return out, (tangent, diff, tap_xs, operands, steps, flags)
+  return out, (tangent, diff, tap_xs, operands, flags)
 
 
 def _skip_scan_bwd(loop, res, ct):
-  tangent, diff, tap_xs, operands, steps, flags = res
+  tangent, diff, tap_xs, operands, flags = res
   tree = jax.tree.structure(flags, is_leaf=_is_flag)
-  _, taps, _, only_tapped = _tap_dots(loop.jaxpr, _deferred(flags), steps.shape[0])
+  _, taps, _, only_tapped = _tap_dots(loop.jaxpr, _deferred(flags), loop.length)
   want, step_want = _wanted(flags), _step_wanted(flags, only_tapped)
-  # Only the outputs with a cotangent are transposed (as in _remat_skip_bwd): the loop's
-  # transpose then passes symbolic zeros, not zeros times an infinite partial derivative.
-  cts = jax.tree.leaves(ct, is_leaf=lambda c: isinstance(c, SymbolicZero))
-  live = [not isinstance(c, SymbolicZero) and jax.typeof(c).dtype != jax.dtypes.float0
-          for c in cts]
-  only_live = lambda outs: [o for o, lv in zip(jax.tree.leaves(outs), live, strict=True) if lv]
-  diff_ct, tap_ct = jax.linear_transpose(lambda d, t: only_live(tangent(d, t)), diff, tap_xs)(
-      [c for c, lv in zip(cts, live) if lv])
+  floats, only_live = _live(ct)  # the loop's transpose then passes symbolic zeros
+  diff_ct, tap_ct = jax.linear_transpose(lambda d, t: only_live(tangent(d, t)), diff,
+                                         tap_xs)(floats)
   # Each deferred product's gradient w.r.t. its const over every step at once: a linear map of
   # the const, vmapped over the step operands (T, ...), transposed at the output cotangents
   # (T, ...): one dot_general that contracts the time axis with the others.
