@@ -1060,6 +1060,35 @@ def _remat_skip_scan(active, body, carry, xs, skipped):
   return jax.lax.scan(lambda c, x: remat_skip_step(active(c, x), body, c, x, skipped), carry, xs)
 
 
+@pytest.mark.parametrize("side, dims, other, const", [
+    (1, (((1,), (0,)), ((), ())), (8, 6), (6, 7)),  # x @ W, the common case
+    (0, (((1,), (1,)), ((), ())), (8, 6), (7, 6)),  # W on the left, contracting its last axis
+    (0, (((0,), (1,)), ((), ())), (8, 6), (6, 7)),
+    (1, (((2,), (1,)), ((0,), (0,))), (2, 8, 6), (2, 6, 7)),  # per-direction kernels
+    (0, (((2,), (2,)), ((0,), (0,))), (2, 8, 6), (2, 7, 6)),
+    (1, (((1,), (0,)), ((), ())), (3, 8, 6), (8, 7)),  # a middle axis contracted
+    (1, (((2,), (0,)), ((), ())), (4, 3, 6), (6, 5, 2)),  # two free axes on the const
+])
+def test_stacked_const_grad_is_the_transpose_of_the_product_over_the_steps(side, dims, other,
+                                                                           const):
+  """layers.stacked_const_grad (skip_scan's gradients of deferred products): the gradient w.r.t.
+  the const of the product summed over a step axis, as jax.linear_transpose gives it, for each
+  layout of the product (const on either side, batch axes, free axes on either operand)."""
+  from cccjax.models.layers import stacked_const_grad
+  params = dict(dimension_numbers=dims, precision=None, preferred_element_type=jnp.float32,
+                out_sharding=None)
+  k1, k2 = jax.random.split(jax.random.key(0))
+  a = jax.random.normal(k1, (5,) + other)
+  dot = jax_core.primitives.dot_general_p.bind
+  over_steps = lambda k: jax.vmap(lambda at: dot(*((k, at) if side == 0 else (at, k)),
+                                                 **params))(a)
+  dy = jax.random.normal(k2, jax.eval_shape(over_steps, jnp.zeros(const)).shape)
+  want = jax.linear_transpose(over_steps, jax.ShapeDtypeStruct(const, jnp.float32))(dy)[0]
+  got = stacked_const_grad(side, params, a, dy)
+  assert got.shape == want.shape
+  np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+
+
 def test_skip_scan_is_a_scan_of_remat_skip_steps_with_the_weights_gradients_after_it(monkeypatch):
   """layers.skip_scan: the values of a lax.scan of remat_skip_step bit for bit, its gradients to
   float rounding (NaN-free where an unused output has an infinite partial derivative); the

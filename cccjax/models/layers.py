@@ -642,6 +642,32 @@ def _tappable(eqn, targets, constvars, length: int) -> bool:
   return length * (nbytes(other) + 2 * nbytes(out)) <= DEFER_MAX_BYTES
 
 
+def stacked_const_grad(side: int, params: dict, other: jax.Array, dy: jax.Array) -> jax.Array:
+  """The gradient w.r.t. k of sum over t of dot_general(k, other[t]) (side 0) or
+  dot_general(other[t], k) (side 1), `params` the dot's, at the output cotangents dy (T, ...):
+  one dot_general that contracts the step axis and other's free axes of the stacks as they lie.
+  `jax.linear_transpose` of the product vmapped over the steps gives the same sums, but XLA:CPU
+  ran its form up to twice as slow: 24 against 11 ms for the speaker's teacher forcing (79 x 208
+  rows, 128 -> 512), 54 against 25 ms for a bi-LSTM's per-direction kernels (docs/performance.md)."""
+  (lc, rc), (lb, rb) = params["dimension_numbers"]
+  oc, ob, kc, kb = (rc, rb, lc, lb) if side == 0 else (lc, lb, rc, rb)
+  o_free = [d for d in range(other.ndim - 1) if d not in oc and d not in ob]
+  n_batch = len(ob)
+  n_kfree = dy.ndim - 1 - n_batch - len(o_free)
+  k_ndim = n_kfree + len(kc) + len(kb)
+  k_free = [d for d in range(k_ndim) if d not in kc and d not in kb]
+  # The product's output axes: batch, then lhs free, then rhs free.
+  o_out = [n_batch + (0 if side == 1 else n_kfree) + i for i in range(len(o_free))]
+  dims = (([0] + [1 + d for d in o_free], [0] + [1 + p for p in o_out]),
+          ([1 + d for d in ob], [1 + i for i in range(n_batch)]))
+  g = jax.lax.dot_general(other, dy, dims, preferred_element_type=params.get("preferred_element_type"))
+  # g's axes: batch, other's contracting axes in order, k's free axes; as k's axes:
+  pair = dict(zip(oc, kc))
+  axes = list(kb) + [pair[d] for d in sorted(oc)] + k_free
+  perm = [axes.index(d) for d in range(k_ndim)]
+  return g if perm == list(range(k_ndim)) else jnp.transpose(g, perm)
+
+
 def _plain_step(loop: _Loop, consts):
   fn = loop.body(consts=consts)
   return lambda c, x: jax.lax.cond(loop.active(c, x), fn, loop.skipped, c, x)
@@ -699,18 +725,10 @@ def _skip_scan_bwd(loop, res, ct):
   floats, only_live = _live(ct)  # the loop's transpose then passes symbolic zeros
   diff_ct, tap_ct = jax.linear_transpose(lambda d, t: only_live(tangent(d, t)), diff,
                                          tap_xs)(floats)
-  # Each deferred product's gradient w.r.t. its const over every step at once: a linear map of
-  # the const, vmapped over the step operands (T, ...), transposed at the output cotangents
-  # (T, ...): one dot_general that contracts the time axis with the others.
+  # Each deferred product's gradient w.r.t. its const over every step at once.
   deferred = collections.defaultdict(list)
   for tap, dy in zip(taps, tap_ct):
-    def over_steps(k, tap=tap, a=operands[tap.operand]):
-      dot = lambda at: jax_core.primitives.dot_general_p.bind(
-          *((k, at) if tap.side == 0 else (at, k)), **tap.params)
-      return jax.vmap(dot)(a)
-    aval = loop.jaxpr.constvars[tap.const].aval
-    deferred[tap.const].append(jax.linear_transpose(
-        over_steps, jax.ShapeDtypeStruct(aval.shape, aval.dtype))(dy)[0])
+    deferred[tap.const].append(stacked_const_grad(tap.side, tap.params, operands[tap.operand], dy))
   first_const = len(want) - len(loop.jaxpr.constvars)
   grads, leaves = iter(diff_ct), []
   for j, w in enumerate(step_want):
