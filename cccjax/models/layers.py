@@ -154,6 +154,17 @@ def _visual_part(size: int, angles: tuple[int, ...]) -> int | None:
   return F if angles == (F,) and F >= SPLIT_VIEWS_FROM else None
 
 
+def rows_dot(x: jax.Array, kernel: jax.Array) -> jax.Array:
+  """x (..., I) @ kernel (I, O) as one product of the (rows, I) matrix: the same floats as the
+  product of x as it is, but autodiff's kernel gradient is then a plain (I, rows) x (rows, O)
+  product, where for a 3-D x XLA:CPU ran it 10-60% slower (the speaker's vocabulary projection,
+  64 x 79 rows, 512 -> 992: 28.5 against 23.6 ms; docs/performance.md)."""
+  if x.ndim <= 2:
+    return jax.lax.dot_general(x, kernel, (((x.ndim - 1,), (0,)), ((), ())))
+  y = jax.lax.dot_general(x.reshape(-1, x.shape[-1]), kernel, (((1,), (0,)), ((), ())))
+  return y.reshape(x.shape[:-1] + kernel.shape[1:])
+
+
 class Dense(nn.Module):
   """nn.Dense (same parameter names, shapes and initialisers) for inputs and/or outputs that hold
   angle blocks in the stored layout: `angles_in` / `angles_out` are their stored offsets in the
@@ -182,7 +193,7 @@ class Dense(nn.Module):
       return kernels + (fold_angles(bias, self.angles_out),)
 
     w = prepared(self, "folded", folded) if self.angles_in or self.angles_out else folded()
-    dot = lambda a, k: jax.lax.dot_general(a, k, (((a.ndim - 1,), (0,)), ((), ())))
+    dot = rows_dot
     if split is None:
       y, w = dot(x, w[0]), w[1:]
     else:
@@ -648,7 +659,8 @@ def stacked_const_grad(side: int, params: dict, other: jax.Array, dy: jax.Array)
   one dot_general that contracts the step axis and other's free axes of the stacks as they lie.
   `jax.linear_transpose` of the product vmapped over the steps gives the same sums, but XLA:CPU
   ran its form up to twice as slow: 24 against 11 ms for the speaker's teacher forcing (79 x 208
-  rows, 128 -> 512), 54 against 25 ms for a bi-LSTM's per-direction kernels (docs/performance.md)."""
+  rows, 128 -> 512), 54 against 25 ms for a bi-LSTM's per-direction kernels
+  (docs/performance.md)."""
   (lc, rc), (lb, rb) = params["dimension_numbers"]
   oc, ob, kc, kb = (rc, rb, lc, lb) if side == 0 else (lc, lb, rc, rb)
   o_free = [d for d in range(other.ndim - 1) if d not in oc and d not in ob]
@@ -660,7 +672,8 @@ def stacked_const_grad(side: int, params: dict, other: jax.Array, dy: jax.Array)
   o_out = [n_batch + (0 if side == 1 else n_kfree) + i for i in range(len(o_free))]
   dims = (([0] + [1 + d for d in o_free], [0] + [1 + p for p in o_out]),
           ([1 + d for d in ob], [1 + i for i in range(n_batch)]))
-  g = jax.lax.dot_general(other, dy, dims, preferred_element_type=params.get("preferred_element_type"))
+  g = jax.lax.dot_general(other, dy, dims,
+                          preferred_element_type=params.get("preferred_element_type"))
   # g's axes: batch, other's contracting axes in order, k's free axes; as k's axes:
   pair = dict(zip(oc, kc))
   axes = list(kb) + [pair[d] for d in sorted(oc)] + k_free

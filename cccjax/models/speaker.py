@@ -15,10 +15,10 @@ import jax
 import jax.numpy as jnp
 
 from cccjax.constants import ANGLE_DIM, EOS, NUM_VIEWS, PAD, UNK
-from cccjax.models.layers import (Dropout, FeatureDropout, LSTM, LSTMState, ModelConfig, SeqEncoder,
-                                  SoftDotAttention, argmax, categorical, check_view_dim, prepare,
-                                  rngs_for, sequence_dropout, skip_scan, step_keys,
-                                  zero_state)
+from cccjax.models.layers import (Dense, Dropout, FeatureDropout, LSTM, LSTMState, ModelConfig,
+                                  SeqEncoder, SoftDotAttention, argmax, categorical,
+                                  check_view_dim, prepare, rngs_for, sequence_dropout, skip_scan,
+                                  step_keys, zero_state)
 
 
 class Decoded(NamedTuple):
@@ -44,7 +44,7 @@ class SpeakerModule(nn.Module):
     self.embed = nn.Embed(c.vocab_size, c.wemb)
     self.dec_lstm = LSTM(c.hidden)
     self.mem_att = SoftDotAttention(tilde=True)
-    self.proj = nn.Dense(c.vocab_size)
+    self.proj = Dense(c.vocab_size)
 
   def encode(self, pano: jax.Array, act: jax.Array, route_mask: jax.Array, train: bool = False,
              env_mask: jax.Array | None = None):
