@@ -193,11 +193,10 @@ class Dense(nn.Module):
       return kernels + (fold_angles(bias, self.angles_out),)
 
     w = prepared(self, "folded", folded) if self.angles_in or self.angles_out else folded()
-    dot = rows_dot
     if split is None:
-      y, w = dot(x, w[0]), w[1:]
+      y, w = rows_dot(x, w[0]), w[1:]
     else:
-      y, w = dot(x[..., :split], w[0]) + dot(x[..., split:], w[1]), w[2:]
+      y, w = rows_dot(x[..., :split], w[0]) + rows_dot(x[..., split:], w[1]), w[2:]
     return y + w[0] if self.use_bias else y
 
 
@@ -772,7 +771,6 @@ def run_lstms(weights, states, xs: jax.Array, mask: jax.Array, reverse):
   # xs: (B, L, I) float32; mask: (B, L) bool, True on a prefix of each row.
   # Returns D final states and D outputs (B, L, H).
   D = len(weights)
-  B, L, I = xs.shape
   flip = lambda x, d: reverse_valid(x, mask) if reverse[d] else x  # batch-major
   m = mask.T[:, None, :, None]  # (L, 1, B, 1): the same for every direction
   w_h = jnp.stack([w[1] for w in weights])  # (D, H, 4H)
@@ -780,10 +778,10 @@ def run_lstms(weights, states, xs: jax.Array, mask: jax.Array, reverse):
 
   # The input projections of every step out of the loop (inside it they were a small matmul per
   # step, forward, recomputed and backward), each direction's as one 2-D matmul over its
-  # time-major rows: as one einsum over (L, D, B, I) its weight gradient was a batched dot with
-  # the batch axis inside, several times slower on CPU with its transposes (docs/performance.md).
-  xw = jnp.stack([(jnp.moveaxis(flip(xs, d), 1, 0).reshape(L * B, I) @ weights[d][0])
-                  .reshape(L, B, -1) for d in range(D)], 1)  # (L, D, B, 4H)
+  # time-major rows (`rows_dot`): as one einsum over (L, D, B, I) its weight gradient was a
+  # batched dot with the batch axis inside, several times slower on CPU (docs/performance.md).
+  xw = jnp.stack([rows_dot(jnp.moveaxis(flip(xs, d), 1, 0), weights[d][0])
+                  for d in range(D)], 1)  # (L, D, B, 4H)
 
   def cell(carry, inp):
     c, h = carry
