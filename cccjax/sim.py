@@ -20,6 +20,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 from flax import struct
+import numpy as np
 
 from cccjax.constants import (HALF_HFOV, LEVEL_ROW, LOW_DOWN, LOW_FORWARD,
                               LOW_LEFT, LOW_RIGHT, LOW_STOP, LOW_UP, NUM_ELEVATIONS, NUM_HEADINGS,
@@ -42,6 +43,10 @@ def make_world(graphs: Graphs, features=None) -> World:
   """features: (R, 36, F) array-like, or None for no visual features (F = 0)."""
   if features is None:
     features = jnp.zeros((1, NUM_VIEWS, 0), jnp.float32)
+  elif isinstance(features, np.ndarray):
+    # device_put, not jnp.asarray: asarray of a host array took a second transient copy (1.5 GB
+    # more peak memory for R2R's 2048-d float16 store, most of it kept; docs/performance.md).
+    features = jax.device_put(features)
   return World(graphs=graphs, features=jnp.asarray(features))
 
 

@@ -17,7 +17,8 @@ from cccjax.models import (LowInput, PanoInput, make_creator, make_discriminator
                            make_speaker, mix, rebuild_action, record_action)
 from cccjax.models.layers import (LSTM, SPLIT_VIEWS_FROM, Dense, Dropout, argmax, LSTMState,
                                   SeqEncoder, SoftDotAttention, categorical, keep_mask, masked_max,
-                                  masked_softmax, open_uniform, reverse_valid, rngs_for,
+                                  map_valid_rows, masked_softmax, open_uniform, reverse_valid,
+                                  rngs_for, rows_sequence_dropout, sequence_dropout,
                                   sequence_keep_mask, tile_angles, zero_state)
 
 VOCAB = 12
@@ -219,6 +220,50 @@ def test_dropout_masks():
   for t in range(9):
     np.testing.assert_array_equal(np.asarray(at(t))[:, 0], seq[:, t])
   assert (seq[:, 0] != seq[:, 1]).mean() > 0.3
+  # Single entries (row, position) of a sequence batch get that batch's masks there.
+  x = rand(4, (4, 9, 50))
+  dense = np.asarray(sequence_dropout(x, key(3), 0.4, 2, 1))
+  r, t = np.meshgrid(np.arange(4), np.arange(9), indexing="ij")
+  rows = jax.jit(lambda x, r, t: rows_sequence_dropout(x, key(3), 0.4, r + 1, t + 2))(
+      x.reshape(-1, 50), jnp.asarray(r.ravel()), jnp.asarray(t.ravel()))
+  np.testing.assert_array_equal(np.asarray(rows).reshape(4, 9, 50), dense)
+
+
+@pytest.mark.parametrize("chunks", [1, 3, 8])
+@pytest.mark.parametrize("valid", ["all", "none", "some", "first_chunk"])
+def test_map_valid_rows_is_the_dense_map_masked(chunks, valid):
+  """map_valid_rows: fn's rows where valid, zeros elsewhere, a tuple of outputs and integer
+  operands included, with the dense map's gradients for the constants and the inputs; the
+  chunks after the last valid row are not computed."""
+  n = 29
+  w = rand(1, (6, 4))
+  x = rand(2, (n, 6))
+  ids = jnp.arange(n, dtype=jnp.int32) % 5
+  v = {"all": np.ones(n, bool), "none": np.zeros(n, bool),
+       "some": np.random.default_rng(3).random(n) < 0.4, "first_chunk": np.arange(n) < 2}[valid]
+  v = jnp.asarray(v)
+  calls = []
+
+  def fn(w, x, ids):
+    jax.debug.callback(lambda: calls.append(1))
+    y = jnp.tanh(x @ w)
+    return y * ids[:, None], jnp.sum(y, -1)
+
+  def dense(w, x):
+    y, s = fn(w, x, ids)
+    return jnp.where(v[:, None], y, 0.0), jnp.where(v, s, 0.0)
+
+  packed = lambda w, x: map_valid_rows(functools.partial(fn, w), v, (x, ids), chunks)
+  loss = lambda f: lambda w, x: jnp.sum(jnp.sin(f(w, x)[0])) + jnp.sum(f(w, x)[1] ** 2)
+  out = jax.jit(packed)(w, x)
+  jax.effects_barrier()
+  size = -(-n // chunks)
+  assert len(calls) == -(-int(v.sum()) // size)  # the chunks that hold a valid row, only
+  for a, b in zip(out, dense(w, x), strict=True):
+    close(a, b)
+  for a, b in zip(jax.jit(jax.grad(loss(packed), (0, 1)))(w, x),
+                  jax.grad(loss(dense), (0, 1))(w, x), strict=True):
+    close(a, b, 1e-4)  # sums over the rows in another order
 
 
 def test_argmax_is_jnp_argmax_ties_and_masks_included():

@@ -119,15 +119,20 @@ def fold_angles(w: jax.Array, angles: tuple[int, ...], axis: int = 0) -> jax.Arr
   ascending. x_stored . fold_angles(W) == tile_angles(x_stored) . W."""
   if not angles:
     return w
-  w = jnp.moveaxis(w, axis, 0)
+  axis = axis % w.ndim
+  # Sliced and summed along `axis` where it lies: moving it to the front made XLA lay the
+  # kernel gradient out transposed, and the optimizer then read it with a stride (5 passes of
+  # 7-12 ms per paper step over each (512, 2176) attention kernel; docs/performance.md).
+  cut = lambda a, b: jax.lax.slice_in_dim(w, a, b, axis=axis)
   parts, prev = [], 0
   for i, c in enumerate(angles):
     p = c + _EXTRA * i  # where the block starts in the tiled layout
-    block = w[p:p + ANGLE_FEAT_DIM].reshape((ANGLE_REPEATS, ANGLE_DIM) + w.shape[1:])
-    parts += [w[prev:p], block.sum(0)]
+    block = cut(p, p + ANGLE_FEAT_DIM)
+    block = block.reshape(w.shape[:axis] + (ANGLE_REPEATS, ANGLE_DIM) + w.shape[axis + 1:])
+    parts += [cut(prev, p), block.sum(axis)]
     prev = p + ANGLE_FEAT_DIM
-  parts.append(w[prev:])
-  return jnp.moveaxis(jnp.concatenate(parts, 0), 0, axis)
+  parts.append(cut(prev, w.shape[axis]))
+  return jnp.concatenate(parts, axis)
 
 
 def tile_angles(x: jax.Array, angles: tuple[int, ...]) -> jax.Array:
@@ -236,13 +241,18 @@ def _hash_bits(key: jax.Array, shape: tuple[int, ...], start: tuple | None = Non
   The key gives two 32-bit seeds; two hash rounds, so streams of two keys never align."""
   if strides is None:
     strides = flat_strides(shape)
-  seed = jax.random.bits(key, (2,), jnp.uint32)
   index = jnp.zeros(shape, jnp.uint32)
   for axis, stride in enumerate(strides):
     pos = jax.lax.broadcasted_iota(jnp.uint32, shape, axis)
     if start is not None:
       pos = pos + jnp.asarray(start[axis]).astype(jnp.uint32)
     index = index + pos * jnp.uint32(stride)  # wraps modulo 2^32: still one hash input per entry
+  return _hash_index(key, index)
+
+
+def _hash_index(key: jax.Array, index: jax.Array) -> jax.Array:
+  """uint32 bits for each uint32 hash input `index`, keyed by `key` (see _hash_bits)."""
+  seed = jax.random.bits(key, (2,), jnp.uint32)
   return _mix32(_mix32(index ^ seed[0]) + seed[1])
 
 
@@ -274,6 +284,19 @@ def sequence_keep_mask(key: jax.Array, shape: tuple[int, int, int], keep: float,
   d = shape[-1]
   bits = _hash_bits(key, shape, start=(row, position, 0), strides=(MAX_POSITIONS * d, d, 1))
   return bits < _threshold(keep)
+
+
+def rows_sequence_dropout(x: jax.Array, key: jax.Array, rate: float, row: jax.Array,
+                          position: jax.Array) -> jax.Array:
+  """`sequence_dropout` of single entries of a sequence batch: x (R, d) holds the entries at
+  (row[r], position[r]), each dropped with the mask the whole (B, T, d) batch gives it there."""
+  if rate == 0.0:
+    return x
+  d = x.shape[-1]
+  base = (row.astype(jnp.uint32) * jnp.uint32(MAX_POSITIONS) + position.astype(jnp.uint32))
+  index = base[:, None] * jnp.uint32(d) + jax.lax.broadcasted_iota(jnp.uint32, x.shape, 1)
+  keep = _hash_index(key, index) < _threshold(1.0 - rate)
+  return jnp.where(keep, x * jnp.asarray(1.0 / (1.0 - rate), x.dtype), 0.0)
 
 
 def argmax(x: jax.Array) -> jax.Array:
@@ -365,6 +388,75 @@ class FeatureDropout(nn.Module):
         return x.replace(env_mask=env_mask)
       return env_drop(x, self.feat_dim, env_mask)
     return Dropout(self.rate, feat_dim=self.feat_dim)(x, deterministic)
+
+
+# --------------------------------------------------------------------------------------------------
+# Row-wise work on the valid rows only
+#
+# A teacher-forced readout runs on every (row, position) of a padded token batch, and R2R's
+# instructions fill about half of their 80 positions (32.7 tokens per row in a paper batch). The
+# rows are put in valid-first order and cut into chunks; a chunk without a valid row is skipped.
+
+# Chunks of the valid-first order: more skip closer to the valid count, but each is a copy of the
+# row-wise program to compile (compile memory). 4 and 8 ran alike on the speaker's readout.
+VALID_ROW_CHUNKS = 4
+# Sequences from this length (instructions: 80 tokens) have their LSTM input projections taken on
+# the valid positions only; routes (at most 20 steps, mostly valid) keep the dense product.
+PACK_FROM_POSITIONS = 32
+
+
+@jax.custom_vjp
+def _permute_rows(x: jax.Array, order: jax.Array, inverse: jax.Array) -> jax.Array:
+  return jnp.take(x, order, axis=0)
+
+
+def _permute_rows_fwd(x, order, inverse):
+  return jnp.take(x, order, axis=0), (order, inverse)
+
+
+def _permute_rows_bwd(res, ct):
+  # A permutation's transpose is the inverse permutation: a gather, not autodiff's scatter-add.
+  order, inverse = res
+  return jnp.take(ct, inverse, axis=0), None, None
+
+
+_permute_rows.defvjp(_permute_rows_fwd, _permute_rows_bwd)
+
+
+def _take_rows(x: jax.Array, order: jax.Array, inverse: jax.Array) -> jax.Array:
+  if jnp.issubdtype(x.dtype, jnp.inexact):
+    return _permute_rows(x, order, inverse)
+  return jnp.take(x, order, axis=0)
+
+
+def map_valid_rows(fn: Callable, valid: jax.Array, xs: tuple, chunks: int | None = None):
+  """fn(*xs) where `valid` (N,) holds and zeros elsewhere, computing only chunks of rows that
+  hold a valid one: the rows (leading axis of each of xs) are put in valid-first order, cut into
+  `chunks` chunks (default VALID_ROW_CHUNKS), and a chunk after the last valid row is skipped
+  (lax.cond). fn must be row-wise: each row of its outputs a function of the same rows of xs
+  (and of constants)."""
+  chunks = chunks or VALID_ROW_CHUNKS
+  n_rows = valid.shape[0]
+  n = jnp.sum(valid, dtype=jnp.int32)
+  # Each row's place in valid-first order (the valid rows, then the others, each in order).
+  inverse = jnp.where(valid, jnp.cumsum(valid) - 1, n + jnp.cumsum(~valid) - 1).astype(jnp.int32)
+  order = jnp.zeros_like(inverse).at[inverse].set(jnp.arange(n_rows, dtype=jnp.int32))
+  size = -(-n_rows // chunks)
+  pad = lambda x: jnp.pad(x, [(0, size * chunks - n_rows)] + [(0, 0)] * (x.ndim - 1))
+  xs = [pad(_take_rows(x, order, inverse)) for x in xs]
+  out_shape = jax.eval_shape(fn, *(x[:size] for x in xs))
+  skipped = lambda *_: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), out_shape)
+  # One cond per chunk, not a loop over them: independent, XLA runs them side by side, and the
+  # speaker's readout ran 12% faster than in a scan (docs/performance.md).
+  parts = [jax.lax.cond(k * size < n, fn, skipped, *(x[k * size:(k + 1) * size] for x in xs))
+           for k in range(chunks)]
+  kept = jnp.arange(n_rows) < n
+
+  def back(*part):  # to the rows' order, zero on the invalid rows of the last computed chunk
+    y = jnp.concatenate(part)[:n_rows]
+    y = jnp.where(kept.reshape((-1,) + (1,) * (y.ndim - 1)), y, jnp.zeros((), y.dtype))
+    return _take_rows(y, inverse, order)
+  return jax.tree.map(back, *parts)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -780,8 +872,14 @@ def run_lstms(weights, states, xs: jax.Array, mask: jax.Array, reverse):
   # step, forward, recomputed and backward), each direction's as one 2-D matmul over its
   # time-major rows (`rows_dot`): as one einsum over (L, D, B, I) its weight gradient was a
   # batched dot with the batch axis inside, several times slower on CPU (docs/performance.md).
-  xw = jnp.stack([rows_dot(jnp.moveaxis(flip(xs, d), 1, 0), weights[d][0])
-                  for d in range(D)], 1)  # (L, D, B, 4H)
+  L, B = mask.shape[1], mask.shape[0]
+  steps = [jnp.moveaxis(flip(xs, d), 1, 0) for d in range(D)]  # (L, B, I), valid prefixes
+  if L >= PACK_FROM_POSITIONS:  # token sequences: about half of their positions are padding
+    project = lambda *rows: tuple(rows_dot(r, w[0]) for r, w in zip(rows, weights))
+    xw = map_valid_rows(project, mask.T.reshape(L * B), tuple(x.reshape(L * B, -1) for x in steps))
+    xw = jnp.stack([x.reshape(L, B, -1) for x in xw], 1)  # (L, D, B, 4H), zeros at padding
+  else:
+    xw = jnp.stack([rows_dot(x, w[0]) for x, w in zip(steps, weights)], 1)  # (L, D, B, 4H)
 
   def cell(carry, inp):
     c, h = carry
@@ -1136,8 +1234,8 @@ class SoftDotAttention(nn.Module):
   angles: tuple[int, ...] = ()
 
   @nn.compact
-  def __call__(self, query: jax.Array, ctx: jax.Array,
-               mask: jax.Array | None = None) -> Attended:
+  def __call__(self, query: jax.Array, ctx: jax.Array, mask: jax.Array | None = None,
+               tilde_rows: Callable | None = None) -> Attended:
     # query: (..., Q) float32; ctx: (..., N, C) float32; mask: (..., N) bool or None.
     # Or query (..., L, Q) with ctx (..., N, C) of the same rank: all L queries read one ctx
     # (a batched matmul, where a ctx broadcast over L was an (..., L, N, C) array and its
@@ -1151,8 +1249,11 @@ class SoftDotAttention(nn.Module):
       context, weights, scores = self._attend(query, ctx, mask)
     h_tilde = None
     if self.tilde:
-      h_tilde = jnp.tanh(Dense(query.shape[-1], self.angles, use_bias=False, name="w_out")(
-          jnp.concatenate([context, query], -1)))
+      w_out = Dense(query.shape[-1], self.angles, use_bias=False, name="w_out")
+      tilde = lambda c, q: jnp.tanh(w_out(jnp.concatenate([c, q], -1)))
+      # tilde_rows(tilde, context, query), where given, stands for tilde(context, query) and
+      # what follows it: a caller that reads out only some rows (map_valid_rows) runs it there.
+      h_tilde = tilde(context, query) if tilde_rows is None else tilde_rows(tilde, context, query)
     return Attended(context, weights, scores, h_tilde)
 
   def _attend(self, query: jax.Array, ctx: jax.Array, mask: jax.Array | None):

@@ -8,6 +8,7 @@ decoded instruction can be fed straight back to `teacher_force` or to a follower
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import NamedTuple
 
 import flax.linen as nn
@@ -15,10 +16,11 @@ import jax
 import jax.numpy as jnp
 
 from cccjax.constants import ANGLE_DIM, EOS, NUM_VIEWS, PAD, UNK
-from cccjax.models.layers import (Dense, Dropout, FeatureDropout, LSTM, LSTMState, ModelConfig,
-                                  SeqEncoder, SoftDotAttention, argmax, categorical,
-                                  check_view_dim, prepare, rngs_for, sequence_dropout, skip_scan,
-                                  step_keys, zero_state)
+from cccjax.models.layers import (PREPARED, Dense, Dropout, FeatureDropout, LSTM, LSTMState,
+                                  ModelConfig, SeqEncoder, SoftDotAttention, argmax, categorical,
+                                  check_view_dim, map_valid_rows, prepare, rngs_for,
+                                  rows_sequence_dropout, sequence_dropout, skip_scan, step_keys,
+                                  zero_state)
 
 
 class Decoded(NamedTuple):
@@ -92,17 +94,36 @@ class SpeakerModule(nn.Module):
     # tokens at -inf, the rest renormalised): samples scored beside ground-truth instructions.
     inp, target = tokens[:, :-1], tokens[:, 1:]
     x = self._drop(self.embed(inp), keys, 0, 0)
-    b = tokens.shape[0]
+    b, t = target.shape
     # h0 = c0 = 0 (A3); masked steps keep the carry, and their outputs are masked out below.
     _, hs = self.dec_lstm.scan(zero_state(b, self.cfg.hidden), x, tok_mask[:, :-1])
-    logits = self._readout(hs, memory, mem_mask, keys, 0)
-    if decoding_policy is not False:
-      rows = jnp.broadcast_to(jnp.asarray(decoding_policy), (b,))[:, None, None]
-      banned = banned_tokens(self.cfg.vocab_size, self.cfg.bos)
-      logits = jnp.where(rows & banned, -jnp.inf, logits)
-    logp_all = jax.nn.log_softmax(logits, axis=-1)
-    logp = jnp.take_along_axis(logp_all, target[..., None], axis=-1)[..., 0]
     mask = tok_mask[:, 1:]
+    policy = jnp.broadcast_to(jnp.asarray(decoding_policy), (b,))
+    banned = banned_tokens(self.cfg.vocab_size, self.cfg.bos)
+
+    def log_probs(tilde, c, q, row, position, token):  # (R,) rows of (row, position)
+      x = tilde(c, q)
+      if keys is not None:
+        x = rows_sequence_dropout(x, keys[2], self.cfg.speaker_dropout, row, position)
+      logits = self.proj(x)
+      if decoding_policy is not False:
+        logits = jnp.where(policy[row][:, None] & banned, -jnp.inf, logits)
+      logp_all = jax.nn.log_softmax(logits, axis=-1)
+      return jnp.take_along_axis(logp_all, token[:, None], axis=-1)[:, 0]
+
+    def readout(tilde, c, q):
+      # After the attention (cheap, over each row's route), the readout's products and softmax
+      # run on the valid positions only: instructions fill about half of the token arrays.
+      flat = lambda a: a.reshape((b * t,) + a.shape[2:])
+      rows = (flat(c), flat(q), jnp.repeat(jnp.arange(b), t), jnp.tile(jnp.arange(t), b),
+              flat(target))
+      f = functools.partial(log_probs, tilde)
+      if self.is_initializing() or self.is_mutable_collection(PREPARED):
+        return f(*rows)  # parameters (or prepared weights) are made here, not inside a cond
+      return map_valid_rows(f, flat(mask), rows)
+
+    h = self._drop(hs, keys, 1, 0)
+    logp = self.mem_att(h, memory, mem_mask, tilde_rows=readout).h_tilde.reshape(b, t)
     return jnp.where(mask, logp, 0.0), mask
 
 
