@@ -398,7 +398,8 @@ class FeatureDropout(nn.Module):
 # rows are put in valid-first order and cut into chunks; a chunk without a valid row is skipped.
 
 # Chunks of the valid-first order: more skip closer to the valid count, but each is a copy of the
-# row-wise program to compile (compile memory). 4 and 8 ran alike on the speaker's readout.
+# row-wise program to compile (compile memory). 4 and 8 ran alike on the speaker's readout
+# (docs/performance.md).
 VALID_ROW_CHUNKS = 4
 # Sequences from this length (instructions: 80 tokens) have their LSTM input projections taken on
 # the valid positions only; routes (at most 20 steps, mostly valid) keep the dense product.
