@@ -286,6 +286,11 @@ def sequence_keep_mask(key: jax.Array, shape: tuple[int, int, int], keep: float,
   return bits < _threshold(keep)
 
 
+def _inverted_dropout(x: jax.Array, keep: jax.Array, rate: float) -> jax.Array:
+  """Inverted dropout with a given mask: x / (1 - rate) where `keep`, zero elsewhere."""
+  return jnp.where(keep, x * jnp.asarray(1.0 / (1.0 - rate), x.dtype), 0.0)
+
+
 def rows_sequence_dropout(x: jax.Array, key: jax.Array, rate: float, row: jax.Array,
                           position: jax.Array) -> jax.Array:
   """`sequence_dropout` of single entries of a sequence batch: x (R, d) holds the entries at
@@ -295,8 +300,7 @@ def rows_sequence_dropout(x: jax.Array, key: jax.Array, rate: float, row: jax.Ar
   d = x.shape[-1]
   base = (row.astype(jnp.uint32) * jnp.uint32(MAX_POSITIONS) + position.astype(jnp.uint32))
   index = base[:, None] * jnp.uint32(d) + jax.lax.broadcasted_iota(jnp.uint32, x.shape, 1)
-  keep = _hash_index(key, index) < _threshold(1.0 - rate)
-  return jnp.where(keep, x * jnp.asarray(1.0 / (1.0 - rate), x.dtype), 0.0)
+  return _inverted_dropout(x, _hash_index(key, index) < _threshold(1.0 - rate), rate)
 
 
 def argmax(x: jax.Array) -> jax.Array:
@@ -331,8 +335,7 @@ def sequence_dropout(x: jax.Array, key: jax.Array, rate: float, position: jax.Ar
   """Inverted dropout of a (B, T, d) sequence with `sequence_keep_mask` (see there)."""
   if rate == 0.0:
     return x
-  keep = sequence_keep_mask(key, x.shape, 1.0 - rate, position, row)
-  return jnp.where(keep, x * jnp.asarray(1.0 / (1.0 - rate), x.dtype), 0.0)
+  return _inverted_dropout(x, sequence_keep_mask(key, x.shape, 1.0 - rate, position, row), rate)
 
 
 def drop_visual(vis: jax.Array, key: jax.Array, rate: float, shape: tuple[int, ...],
@@ -341,8 +344,7 @@ def drop_visual(vis: jax.Array, key: jax.Array, rate: float, shape: tuple[int, .
   first, then the angle values), with that array's masks: each entry hashes its index in `shape`
   (from `start`), so a block read apart gets the whole array's masks."""
   bits = _hash_bits(key, vis.shape, start=start, strides=flat_strides(shape))
-  scale = jnp.asarray(1.0 / (1.0 - rate), vis.dtype)
-  return jnp.where(bits < _threshold(1.0 - rate), vis * scale, 0.0)
+  return _inverted_dropout(vis, bits < _threshold(1.0 - rate), rate)
 
 
 class Dropout(nn.Module):
@@ -365,7 +367,7 @@ class Dropout(nn.Module):
       return x.replace(drop_key=self.make_rng("dropout"), rate=self.rate)
     if self.feat_dim is None:
       keep = keep_mask(self.make_rng("dropout"), x.shape, 1.0 - self.rate)
-      return jnp.where(keep, x * jnp.asarray(1.0 / (1.0 - self.rate), x.dtype), 0.0)
+      return _inverted_dropout(x, keep, self.rate)
     # The visual dims' entries of x's mask (the same bits), dropped before the angle dims are
     # joined back: the layers that read views slice that concatenation away (Dense,
     # SoftDotAttention), and XLA fuses the table gather, conversion and mask into one pass.

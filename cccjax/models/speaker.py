@@ -69,13 +69,12 @@ class SpeakerModule(nn.Module):
       return x
     return sequence_dropout(x, keys[i], self.cfg.speaker_dropout, position, row)
 
-  def _readout(self, h: jax.Array, memory: jax.Array, mem_mask: jax.Array, keys, position,
-               row=0):
-    # h: (B, T, H) decoder LSTM outputs -> logits (B, T, V); every position attends over the
-    # same memory (SoftDotAttention's shared context).
-    h = self._drop(h, keys, 1, position, row)
-    x = self.mem_att(h, memory, mem_mask).h_tilde
-    return self.proj(self._drop(x, keys, 2, position, row))
+  def _logits(self, x: jax.Array, keys, row: jax.Array, position: jax.Array) -> jax.Array:
+    # x: (R, H) attended outputs at (row[r], position[r]) -> logits (R, V): the readout after
+    # the memory attention, the same for a decoding step and for teacher forcing.
+    if keys is not None:
+      x = rows_sequence_dropout(x, keys[2], self.cfg.speaker_dropout, row, position)
+    return self.proj(x)
 
   def decode_step(self, carry: LSTMState, prev_token: jax.Array, memory: jax.Array,
                   mem_mask: jax.Array, keys=None, position: jax.Array | int = 0,
@@ -85,7 +84,11 @@ class SpeakerModule(nn.Module):
     # -> carry, logits (B, V) at position + 1
     x = self._drop(self.embed(prev_token)[:, None], keys, 0, position, first_row)[:, 0]
     carry, h = self.dec_lstm(carry, x)
-    return carry, self._readout(h[:, None], memory, mem_mask, keys, position, first_row)[:, 0]
+    b = h.shape[0]
+    row, at = first_row + jnp.arange(b), jnp.broadcast_to(position, (b,))
+    head = lambda tilde, c, q: self._logits(tilde(c, q)[:, 0], keys, row, at)
+    h = self._drop(h[:, None], keys, 1, position, first_row)
+    return carry, self.mem_att(h, memory, mem_mask, tilde_rows=head).h_tilde
 
   def teacher_force(self, memory: jax.Array, mem_mask: jax.Array, tokens: jax.Array,
                     tok_mask: jax.Array, keys=None, decoding_policy=False):
@@ -102,10 +105,7 @@ class SpeakerModule(nn.Module):
     banned = banned_tokens(self.cfg.vocab_size, self.cfg.bos)
 
     def log_probs(tilde, c, q, row, position, token):  # (R,) rows of (row, position)
-      x = tilde(c, q)
-      if keys is not None:
-        x = rows_sequence_dropout(x, keys[2], self.cfg.speaker_dropout, row, position)
-      logits = self.proj(x)
+      logits = self._logits(tilde(c, q), keys, row, position)
       if decoding_policy is not False:
         logits = jnp.where(policy[row][:, None] & banned, -jnp.inf, logits)
       logp_all = jax.nn.log_softmax(logits, axis=-1)
