@@ -46,6 +46,7 @@ def make_world(graphs: Graphs, features=None) -> World:
   elif isinstance(features, np.ndarray):
     # device_put, not jnp.asarray: asarray of a host array took a second transient copy (1.5 GB
     # more peak memory for R2R's 2048-d float16 store, most of it kept; docs/performance.md).
+    # On CPU a 64-byte-aligned array, as a memory-mapped store is, is used in place (no copy).
     features = jax.device_put(features)
   return World(graphs=graphs, features=jnp.asarray(features))
 

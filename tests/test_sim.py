@@ -47,6 +47,18 @@ def reference_candidates(conn_file, vp, base_view):
   return [(vid, ix, h, e) for vid, (_, ix, h, e) in found.items()]
 
 
+def test_world_reads_a_stored_feature_table_in_place(tiny_world):
+  """One copy of the features in memory: on CPU the world uses a memory-mapped store (read-only,
+  64-byte aligned) in place, where a copy would double R2R's 1.5 GB store."""
+  if jax.default_backend() != "cpu":
+    pytest.skip("in-place use of host memory is XLA:CPU's")
+  feats = tiny_world.features
+  assert isinstance(feats, np.memmap) and not feats.flags.writeable
+  world = sim.make_world(tiny_world.graphs(), feats)
+  assert world.features.unsafe_buffer_pointer() == feats.ctypes.data
+  np.testing.assert_array_equal(np.asarray(world.features), feats)
+
+
 def test_angle_feature_order():
   f = np.asarray(sim.angle_feature(0.3, -0.5))
   assert f.shape == (4,)  # EnvDrop's 32 copies are folded into the weights (models/layers.py)

@@ -28,16 +28,30 @@ def _world_root(scale: str, cache_dir: str) -> tuple[str, float, bool]:
 
 def random_feature_store(ds, feature_dim: int, seed: int = 0):
   """`ds` with random float16 features of `feature_dim` dims for every included viewpoint (the
-  size of the official ResNet store at 2048), drawn in chunks: host memory is the store's."""
+  size of the official ResNet store at 2048), drawn in chunks: host memory is the store's.
+
+  Read-only and 64-byte aligned, as a store opened from disk is (a memory map; .npy data starts
+  at a multiple of 64): XLA:CPU then uses it in place, where it copies a writable or misaligned
+  array (1.5 GB more at 2048-d; docs/performance.md, one copy of the store)."""
   rows = np.cumsum(ds.arrays["node_mask"].astype(bool).ravel()) - 1
   n = int(rows[-1]) + 1
-  feats = np.empty((n, 36, feature_dim), np.float16)
+  feats = _aligned_empty((n, 36, feature_dim), np.float16)
   rng = np.random.default_rng(seed)
   for i in range(0, n, 512):
     feats[i:i + 512] = rng.standard_normal((min(512, n - i), 36, feature_dim), np.float32)
+  feats.flags.writeable = False
   mask = ds.arrays["node_mask"].astype(bool)
   feat_row = np.where(mask, rows.reshape(mask.shape), 0).astype(np.int32)
   return dataclasses.replace(ds, feat_row=feat_row, features=feats)
+
+
+def _aligned_empty(shape: tuple[int, ...], dtype, align: int = 64) -> np.ndarray:
+  """np.empty whose data starts at a multiple of `align` bytes (malloc's large blocks start 16
+  bytes past a page)."""
+  size = int(np.prod(shape)) * np.dtype(dtype).itemsize
+  raw = np.empty(size + align, np.uint8)
+  start = -raw.ctypes.data % align
+  return raw[start:start + size].view(dtype).reshape(shape)
 
 
 def build_setup(preset: str, scale: str, batch: int, cache_dir: str, data_dir: str | None = None,
