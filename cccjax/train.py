@@ -27,11 +27,16 @@ AGENTS = ("follower", "speaker", "creator", "discriminator", "sampler")
 
 
 def agents_of(cfg: Config) -> tuple[str, ...]:
-  """The agents a preset's state holds, the same in every phase, so that one layout serves its
-  phases and checkpoints (a phase's unused agents get zero gradients). π_APS only where the
-  preset is APS: at the paper scale and 2048-d features its 11.3 M parameters and their Adam
-  moments take 136 MB, and the other presets' checkpoints keep their layout."""
-  return AGENTS if cfg.method.aps else tuple(a for a in AGENTS if a != "sampler")
+  """The agents a preset's state holds: those some phase of it trains (the base phase trains the
+  follower and the speaker), the same in every phase, so that one layout serves its phases and
+  checkpoints (a phase's unused agents get zero gradients). The creator and its discriminator
+  only where the method makes counterfactual scenes, π_APS only where it is APS: at the paper
+  scale and 2048-d features, creator and discriminator take 91 MB of parameters and 182 MB of
+  Adam moments, π_APS 136 MB in all, and every step would update them with zero gradients."""
+  m = cfg.method
+  uses = dict(creator=m.counterfactual, discriminator=m.counterfactual and m.creator_adv,
+              sampler=m.aps)
+  return tuple(a for a in AGENTS if uses.get(a, True))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -55,7 +60,7 @@ def make_agents(cfg: Config, vocab_size: int, feat_dim: int) -> Agents:
 @struct.dataclass
 class TrainState:
   step: jax.Array  # () int32 updates done
-  params: dict  # {follower, speaker, creator, discriminator}, + sampler for APS (agents_of)
+  params: dict  # {follower, speaker}, + creator, discriminator, sampler (agents_of)
   opt_state: Any
   baselines: terms.Baselines  # running means of the score-function terms' rewards
   key: jax.Array  # typed base key; step keys are fold_in(key, step)

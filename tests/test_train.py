@@ -92,10 +92,14 @@ def test_one_train_step_of_every_preset(placed_world, preset, request, smoke_ste
   state, m = step(world, state, lab, u)
   m = jax.device_get(m)
   assert finite(m) and finite(state.params)
-  # Gradient routing: which agents each method trains (BT's speaker is frozen).
+  # Gradient routing: which agents each method trains (BT's and APS's speaker is frozen); the
+  # state holds no agent that no phase trains.
   uses_creator = cfg.method.counterfactual
-  assert m["gnorm_follower"] > 0
-  assert (m["gnorm_creator"] > 0) == uses_creator
-  assert (m["gnorm_discriminator"] > 0) == (uses_creator and cfg.method.creator_adv)
+  held = {"follower", "speaker"} | ({"creator"} if uses_creator else set()) | (
+      {"discriminator"} if uses_creator and cfg.method.creator_adv else set()) | (
+      {"sampler"} if cfg.method.aps else set())
+  assert set(state.params) == held and {k for k in m if k.startswith("gnorm_")} == {
+      f"gnorm_{a}" for a in held}
+  for a in held - {"speaker"}:
+    assert m[f"gnorm_{a}"] > 0, a
   assert (m["gnorm_speaker"] > 0) == (not (cfg.method.bt or cfg.method.aps))
-  assert ("gnorm_sampler" in m) == cfg.method.aps and m.get("gnorm_sampler", 1.0) > 0
