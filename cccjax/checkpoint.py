@@ -91,14 +91,23 @@ _UNTYPED_BASELINES = dict(f=("cycle_a", "mean"), nf=("cycle_a", "count"), s=("cy
                           p=("aps", "mean"), np=("aps", "count"))
 
 
+def _agents(manifest: list) -> set:
+  return {m[0][1] for m in manifest if len(m[0]) > 1 and m[0][0] == "params"}
+
+
 def _upgraded(saved: list, leaves: list, expected: list) -> tuple[list, list]:
   """An older checkpoint's leaves under this version's names, in this version's order, where
-  only their names changed (the untyped reward baselines); any other manifest as it is."""
+  only their names changed (the untyped reward baselines) or it also holds agents that this
+  version's state leaves out (presets that never train them: train.agents_of; their
+  parameters and moments were never updated); any other manifest as it is."""
   if saved == expected:
     return saved, leaves
   rename = lambda path: (["baselines", *_UNTYPED_BASELINES[path[1]]] if len(path) == 2 and
                          path[0] == "baselines" and path[1] in _UNTYPED_BASELINES else path)
-  by_name = {tuple(rename(m[0])): ([rename(m[0]), *m[1:]], x) for m, x in zip(saved, leaves)}
+  unheld = _agents(saved) - _agents(expected)
+  unheld_leaf = lambda path: path[0] in ("params", "opt_state") and not unheld.isdisjoint(path)
+  by_name = {tuple(rename(m[0])): ([rename(m[0]), *m[1:]], x) for m, x in zip(saved, leaves)
+             if not unheld_leaf(m[0])}
   if set(by_name) != {tuple(m[0]) for m in expected}:
     return saved, leaves
   pairs = [by_name[tuple(m[0])] for m in expected]
