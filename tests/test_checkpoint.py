@@ -118,23 +118,26 @@ def test_a_checkpoint_with_untyped_reward_baselines_restores_into_the_typed_ones
 
 
 def test_a_checkpoint_with_agents_the_preset_no_longer_holds_restores(tmp_path):
-  """Base presets' checkpoints from before train.agents_of left out the agents they never
-  train held a creator too (never updated): it restores without them, the rest bit for bit."""
+  """A base preset's checkpoint saved before its state left out the agents it never trains
+  (train.agents_of) holds a creator too: it restores without it, the rest bit for bit."""
+  index = dict(creator=0, follower=1, speaker=2)
+
   def state(agents, seed):
-    rng = np.random.default_rng(seed)
-    params = {a: dict(w=rng.normal(size=(3, 2)).astype(np.float32)) for a in agents}
+    # Per-agent values and one Adam update, so that the moments are not zeros.
+    rng = {a: np.random.default_rng([seed, index[a]]) for a in agents}
+    params = {a: dict(w=rng[a].normal(size=(3, 2)).astype(np.float32)) for a in agents}
+    grads = {a: dict(w=rng[a].normal(size=(3, 2)).astype(np.float32)) for a in agents}
     opt = optax.multi_transform({a: optax.adam(1e-3) for a in agents}, {a: a for a in agents})
+    _, opt_state = opt.update(grads, opt.init(params), params)
     tree = parallel.replicate(parallel.make_mesh(), dict(
-        step=np.int32(5), params=params, opt_state=opt.init(params),
-        baselines=dict(n=np.float32(seed))))
+        step=np.int32(5), params=params, opt_state=opt_state, baselines=dict(n=np.float32(seed))))
     return TrainState(key=jax.random.key(seed, impl="rbg"), **tree)
+
   old = state(("creator", "follower", "speaker"), 1)
   checkpoint.Checkpoints(str(tmp_path)).save(old)
   back = checkpoint.Checkpoints(str(tmp_path)).restore(state(("follower", "speaker"), 2))
   assert set(back.params) == {"follower", "speaker"}
-  kept = old.replace(params={a: old.params[a] for a in ("follower", "speaker")},
-                     opt_state=state(("follower", "speaker"), 1).opt_state)
-  for x, y in zip(_leaves(back), _leaves(kept), strict=True):
+  for x, y in zip(_leaves(back), _leaves(state(("follower", "speaker"), 1)), strict=True):
     np.testing.assert_array_equal(x, y)
   # Not the other way: a checkpoint that lacks an agent the model holds is refused.
   checkpoint.Checkpoints(str(tmp_path / "b")).save(state(("follower", "speaker"), 3))
