@@ -281,9 +281,20 @@ def sequence_keep_mask(key: jax.Array, shape: tuple[int, int, int], keep: float,
   `position`: the mask of one step t, shape (B, 1, d) at position t, equals the whole sequence's
   mask[:, t:t+1], and rows r.. of a batch are rows r.. of any larger batch's mask (speaker
   decoding and the teacher-forced scoring of its samples draw the same dropout)."""
-  d = shape[-1]
-  bits = _hash_bits(key, shape, start=(row, position, 0), strides=(MAX_POSITIONS * d, d, 1))
-  return bits < _threshold(keep)
+  b, t, d = shape
+  rows = jax.lax.broadcasted_iota(jnp.uint32, (b, t), 0) + jnp.asarray(row).astype(jnp.uint32)
+  positions = (jax.lax.broadcasted_iota(jnp.uint32, (b, t), 1)
+               + jnp.asarray(position).astype(jnp.uint32))
+  return _hash_index(key, _sequence_index(rows, positions, d)) < _threshold(keep)
+
+
+def _sequence_index(row: jax.Array, position: jax.Array, d: int) -> jax.Array:
+  """(..., d) uint32 hash inputs of the entries (row, position, 0..d-1) of a sequence batch,
+  row and position (...) of the same shape: one layout for a whole batch's mask and for single
+  entries of it (wraps modulo 2^32, as _hash_bits)."""
+  base = row.astype(jnp.uint32) * jnp.uint32(MAX_POSITIONS) + position.astype(jnp.uint32)
+  return base[..., None] * jnp.uint32(d) + jax.lax.broadcasted_iota(
+      jnp.uint32, base.shape + (d,), base.ndim)
 
 
 def _inverted_dropout(x: jax.Array, keep: jax.Array, rate: float) -> jax.Array:
@@ -297,9 +308,7 @@ def rows_sequence_dropout(x: jax.Array, key: jax.Array, rate: float, row: jax.Ar
   (row[r], position[r]), each dropped with the mask the whole (B, T, d) batch gives it there."""
   if rate == 0.0:
     return x
-  d = x.shape[-1]
-  base = (row.astype(jnp.uint32) * jnp.uint32(MAX_POSITIONS) + position.astype(jnp.uint32))
-  index = base[:, None] * jnp.uint32(d) + jax.lax.broadcasted_iota(jnp.uint32, x.shape, 1)
+  index = _sequence_index(row, position, x.shape[-1])
   return _inverted_dropout(x, _hash_index(key, index) < _threshold(1.0 - rate), rate)
 
 
